@@ -1,0 +1,27 @@
+"""Configs: frozen dataclasses, the `paper` / `cpu` / `tiny` presets, overrides."""
+
+from mfjax.configs.base import (
+    CameraConfig,
+    Config,
+    ConfigError,
+    LidarConfig,
+    LossConfig,
+    ModelConfig,
+    OptimizerConfig,
+)
+from mfjax.configs.overrides import apply_overrides
+from mfjax.configs.presets import PRESETS, VARIANTS, get_config
+
+__all__ = [
+    "CameraConfig",
+    "Config",
+    "ConfigError",
+    "LidarConfig",
+    "LossConfig",
+    "ModelConfig",
+    "OptimizerConfig",
+    "PRESETS",
+    "VARIANTS",
+    "apply_overrides",
+    "get_config",
+]

@@ -1,0 +1,272 @@
+"""Configuration dataclasses for mfjax.
+
+Every config is a frozen dataclass: hashable, so a whole `Config` can be a
+static argument of `jax.jit`, and comparable, so tests can check presets.
+Sizes are data: the presets in `presets.py` are instances of these classes,
+never code paths.
+
+Frames and units used throughout mfjax:
+  * vehicle frame: x forward, y left, z up, metres, origin at the rear axle
+    centre on the ground;
+  * angles in radians inside code, degrees only in config fields whose name
+    ends in `_deg`;
+  * images are [H, W, C] (NHWC with a batch axis in front).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+
+class ConfigError(ValueError):
+  """A config field has a value that cannot work; the message names it."""
+
+
+def _check(condition: bool, message: str) -> None:
+  if not condition:
+    raise ConfigError(message)
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraConfig:
+  """The stitched 3-camera range view (TransFuser 2022 rig).
+
+  Three pinhole cameras share one optical centre at `position` and look at
+  `yaws_deg` (vehicle frame, positive = left). Each camera image is
+  `camera_width_px` wide and covers `camera_fov_deg` horizontally; the three
+  are placed side by side (left, front, right) and the centre `width` columns
+  are kept. Rows are centred on the horizon with the same focal length.
+  """
+
+  height: int = 160  # px, rows of the stitched view
+  width: int = 704  # px, columns of the stitched, centre-cropped view
+  camera_width_px: float = 320.0  # px, one camera's width before stitching
+  camera_fov_deg: float = 60.0  # horizontal field of view of one camera
+  yaws_deg: tuple[float, ...] = (60.0, 0.0, -60.0)  # left, front, right
+  position: tuple[float, float, float] = (1.3, 0.0, 2.3)  # m, vehicle frame
+
+  @property
+  def focal_px(self) -> float:
+    """Focal length in px, the same for rows and columns."""
+    return 0.5 * self.camera_width_px / math.tan(math.radians(0.5 * self.camera_fov_deg))
+
+  @property
+  def crop_offset_px(self) -> float:
+    """Columns dropped on the left of the stitched strip by the centre crop."""
+    return 0.5 * (len(self.yaws_deg) * self.camera_width_px - self.width)
+
+  def validate(self) -> None:
+    _check(self.height > 0 and self.width > 0, f"camera: height/width must be > 0, got {self.height}x{self.width}")
+    _check(0.0 < self.camera_fov_deg < 180.0, f"camera.camera_fov_deg must be in (0, 180), got {self.camera_fov_deg}")
+    _check(
+        self.crop_offset_px >= 0.0,
+        f"camera.width={self.width} is wider than the stitched strip "
+        f"({len(self.yaws_deg)} x camera_width_px={self.camera_width_px})",
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class LidarConfig:
+  """LiDAR input: the BEV grid it is featurised on, and the raw point budget.
+
+  The BEV grid is TransFuser's: square, `bev_size` cells at
+  `pixels_per_meter`, covering x in [0, bev_size / ppm] metres ahead of the
+  LiDAR mount and y in +-bev_size / (2 ppm). Row 0 is the farthest row (up is
+  forward), column 0 the leftmost (y > 0).
+  """
+
+  bev_size: int = 256  # cells per side
+  pixels_per_meter: float = 8.0  # cells per metre
+  position: tuple[float, float, float] = (1.3, 0.0, 2.5)  # m, vehicle frame
+  encoder: Literal["histogram", "pillars"] = "histogram"
+  histogram_split_height: float = 0.2  # m above ground between the 2 channels
+  histogram_max_count: int = 5  # counts are clipped here, then divided by it
+  max_points: int = 8192  # fixed-size point cloud for the pillar encoder
+  pillar_features: int = 32  # learned channels; +1 occupancy channel (33 in the paper)
+
+  @property
+  def range_m(self) -> float:
+    """Metres covered ahead (and side to side) by the BEV grid."""
+    return self.bev_size / self.pixels_per_meter
+
+  @property
+  def input_channels(self) -> int:
+    """Channels of the BEV tensor that enters the LiDAR branch."""
+    return 2 if self.encoder == "histogram" else self.pillar_features + 1
+
+  def validate(self) -> None:
+    _check(self.bev_size > 0 and self.bev_size % 32 == 0, f"lidar.bev_size must be a positive multiple of 32, got {self.bev_size}")
+    _check(self.pixels_per_meter > 0, f"lidar.pixels_per_meter must be > 0, got {self.pixels_per_meter}")
+    _check(self.encoder in ("histogram", "pillars"), f"lidar.encoder must be 'histogram' or 'pillars', got {self.encoder!r}")
+    _check(self.max_points > 0, f"lidar.max_points must be > 0, got {self.max_points}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+  """Sizes and switches of the MaskFuser network (paper Sec. III)."""
+
+  # Modalities: 'camera_lidar' is MaskFuser; 'camera' the image-only variant.
+  modalities: Literal["camera_lidar", "camera"] = "camera_lidar"
+  # CNN trunks (RegNetY-style). Both branches use the same widths.
+  stem_width: int = 32
+  stage_widths: tuple[int, int] = (72, 216)  # channels after stage 1 and 2
+  stage_depths: tuple[int, int] = (2, 5)  # blocks per stage (RegNetY-3.2GF)
+  group_width: int = 24  # channels per group of the 3x3 grouped conv
+  se_ratio: float = 0.25  # squeeze-excitation ratio; 0 disables it
+  norm_groups: int = 8  # GroupNorm groups (the paper disables batch norm)
+  feature_dim: int = 512  # channels of both final maps
+  # Early fusion, after stage 1 and 2.
+  early_fusion: Literal["none", "plain", "mbt"] = "mbt"
+  mbt_dim: int = 512  # hidden width of the MBT transformers
+  mbt_heads: int = 4
+  mbt_column_layers: int = 2  # self-attention layers along each image column
+  mbt_decoder_layers: int = 1  # polar-query cross-attention layers
+  mbt_fusion_layers: int = 1  # self-attention layers over [BEV(camera), BEV(LiDAR)]
+  max_depth: float = 32.0  # m; MBT depth ranges are fractions of it
+  mbt_depth_fractions: tuple[tuple[float, float], tuple[float, float]] = ((0.0, 0.625), (0.625, 0.95))
+  mbt_depth_bins: tuple[int, int] = (25, 13)  # polar depth bins per stage
+  mbt_polar_columns: tuple[int, int] = (176, 176)  # polar columns per stage
+  # Cells per side of the BEV grid the fusion attention runs on; 0 = the full
+  # LiDAR map of that stage (the paper's N*), smaller = average-pooled tokens.
+  mbt_fusion_grid: tuple[int, int] = (0, 0)
+  plain_layers: int = 1  # TransFuser-style attention layers per stage
+  plain_image_anchors: tuple[int, int] = (5, 22)  # pooled image grid for 'plain'
+  plain_bev_anchors: tuple[int, int] = (8, 8)  # pooled BEV grid for 'plain'
+  # Late fusion.
+  late_fusion: Literal["cnn", "vit_separate", "vit_shared"] = "vit_shared"
+  patch_size: int = 4  # feature-map cells per token side
+  token_dim: int = 512
+  vit_layers: int = 4
+  vit_heads: int = 4
+  mlp_ratio: float = 4.0
+  decoder_dim: int = 512  # MAE decoder width
+  decoder_layers: int = 4
+  decoder_heads: int = 4
+  # Heads.
+  num_waypoints: int = 4
+  waypoint_hidden: int = 256  # z in R^256, the GRU hidden state
+  waypoint_token_dim: int = 32  # per-token projection before flattening into z
+  head_channels: int = 64  # channels of the convolutional perception decoders
+  perception_stride: int = 1  # depth/semantics output = image size / stride
+  bev_label_size: int = 64  # BEV segmentation and detection output, cells per side
+  num_semantic_classes: int = 7
+  num_bev_classes: int = 3
+  num_yaw_bins: int = 12
+  dtype: Literal["float32", "bfloat16"] = "float32"  # compute dtype; params stay float32
+
+  def validate(self) -> None:
+    _check(self.modalities in ("camera_lidar", "camera"), f"model.modalities must be 'camera_lidar' or 'camera', got {self.modalities!r}")
+    _check(self.early_fusion in ("none", "plain", "mbt"), f"model.early_fusion must be none|plain|mbt, got {self.early_fusion!r}")
+    _check(
+        self.late_fusion in ("cnn", "vit_separate", "vit_shared"),
+        f"model.late_fusion must be cnn|vit_separate|vit_shared, got {self.late_fusion!r}",
+    )
+    _check(
+        self.modalities == "camera_lidar" or self.early_fusion == "none",
+        f"model.modalities='camera' needs model.early_fusion='none', got {self.early_fusion!r}",
+    )
+    for name in ("token_dim", "mbt_dim", "decoder_dim"):
+      heads = {"token_dim": self.vit_heads, "mbt_dim": self.mbt_heads, "decoder_dim": self.decoder_heads}[name]
+      _check(getattr(self, name) % heads == 0, f"model.{name}={getattr(self, name)} is not divisible by its {heads} heads")
+    for width in (self.stem_width, *self.stage_widths):
+      _check(width % self.norm_groups == 0, f"model.norm_groups={self.norm_groups} does not divide channel width {width}")
+    for width in self.stage_widths:
+      _check(width % self.group_width == 0, f"model.group_width={self.group_width} does not divide stage width {width}")
+    _check(self.feature_dim % self.norm_groups == 0, f"model.norm_groups={self.norm_groups} does not divide feature_dim={self.feature_dim}")
+    for lo, hi in self.mbt_depth_fractions:
+      _check(0.0 <= lo < hi <= 1.0, f"model.mbt_depth_fractions must be increasing in [0, 1], got {self.mbt_depth_fractions}")
+    _check(self.dtype in ("float32", "bfloat16"), f"model.dtype must be float32 or bfloat16, got {self.dtype!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+  """Loss weights (paper "Implementation Details") and reconstruction options."""
+
+  waypoints: float = 1.0
+  depth: float = 1.0
+  semantics: float = 1.0
+  bev: float = 1.0
+  detection_heatmap: float = 0.2
+  detection_yaw: float = 0.2
+  detection_regression: float = 0.2
+  reconstruction_image: float = 1.0  # lambda_1
+  reconstruction_lidar: float = 1.0  # lambda_2
+  reconstruct_masked_only: bool = True  # MAE: loss on removed tokens only
+  norm_pix_loss: bool = False  # MAE's per-patch target normalisation
+  bev_class_weights: tuple[float, float, float] = (1.0, 1.0, 3.0)  # other, road, lane marking
+  focal_alpha: float = 2.0
+  focal_beta: float = 4.0
+  depth_max: float = 50.0  # m; depth labels are clipped here and scaled to [0, 1]
+
+  def validate(self) -> None:
+    for field in dataclasses.fields(self):
+      value = getattr(self, field.name)
+      if isinstance(value, float):
+        _check(math.isfinite(value) and value >= 0.0, f"loss.{field.name} must be finite and >= 0, got {value}")
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimizerConfig:
+  """AdamW as in the paper: lr 1e-4, wd 0.01, betas (0.9, 0.999), x0.1 at 30/41."""
+
+  learning_rate: float = 1e-4
+  weight_decay: float = 0.01
+  b1: float = 0.9
+  b2: float = 0.999
+  decay_at_fraction: float = 30.0 / 41.0  # of the run's steps
+  decay_factor: float = 0.1
+  grad_clip_norm: float = 0.0  # 0 disables clipping
+
+  def validate(self) -> None:
+    _check(self.learning_rate > 0, f"optimizer.learning_rate must be > 0, got {self.learning_rate}")
+    _check(0.0 <= self.decay_at_fraction <= 1.0, f"optimizer.decay_at_fraction must be in [0, 1], got {self.decay_at_fraction}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+  """Everything that defines a model and its losses."""
+
+  name: str = "paper"
+  camera: CameraConfig = CameraConfig()
+  lidar: LidarConfig = LidarConfig()
+  model: ModelConfig = ModelConfig()
+  loss: LossConfig = LossConfig()
+  optimizer: OptimizerConfig = OptimizerConfig()
+
+  def validate(self) -> "Config":
+    """Checks every field and the shapes they imply; returns self."""
+    self.camera.validate()
+    self.lidar.validate()
+    self.model.validate()
+    self.loss.validate()
+    self.optimizer.validate()
+    m, cam, lid = self.model, self.camera, self.lidar
+    token_px = 8 * m.patch_size  # trunk stride 8, then patch_size cells
+    _check(
+        cam.height % token_px == 0 and cam.width % token_px == 0,
+        f"camera {cam.height}x{cam.width} must be divisible by 8*model.patch_size={token_px}",
+    )
+    _check(lid.bev_size % token_px == 0, f"lidar.bev_size={lid.bev_size} must be divisible by 8*model.patch_size={token_px}")
+    _check(
+        lid.bev_size % m.bev_label_size == 0,
+        f"lidar.bev_size={lid.bev_size} must be a multiple of model.bev_label_size={m.bev_label_size}",
+    )
+    _check(
+        cam.height % m.perception_stride == 0 and cam.width % m.perception_stride == 0,
+        f"model.perception_stride={m.perception_stride} must divide the image size {cam.height}x{cam.width}",
+    )
+    for stage, (grid, stride) in enumerate(zip(m.mbt_fusion_grid, (4, 8))):
+      cells = lid.bev_size // stride
+      _check(
+          grid == 0 or (grid > 0 and cells % grid == 0),
+          f"model.mbt_fusion_grid[{stage}]={grid} must be 0 or divide the stage's BEV size {cells}",
+      )
+    if m.early_fusion == "mbt":
+      max_range = lid.range_m
+      _check(
+          m.max_depth * m.mbt_depth_fractions[-1][1] <= math.hypot(max_range, max_range / 2) + 1e-6,
+          f"model.max_depth={m.max_depth} reaches beyond the BEV grid",
+      )
+    return self

@@ -1,0 +1,122 @@
+"""Named presets: `paper` (the paper's shapes), `cpu` (a 2-core CPU) and `tiny` (tests).
+
+Presets are data. `get_config(name)` returns a validated `Config`; `variant`
+applies one of the paper's ablation settings (`VARIANTS`) on top, and
+`overrides` are dotted `field=value` strings (see `overrides.py`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from mfjax.configs.base import CameraConfig, Config, ConfigError, LidarConfig, LossConfig, ModelConfig, OptimizerConfig
+from mfjax.configs.overrides import apply_overrides
+
+# The paper: 3x160x704 image, 256x256 BEV, RegNetY-3.2GF stages 1-2, MBT with
+# (25, 176) and (13, 176) polar queries, 5x22 + 8x8 = 174 tokens of 512.
+PAPER = Config(name="paper")
+
+# Small enough to pretrain and imitate on a 2-core CPU in about an hour:
+# 64x256 image, 128x128 BEV at 4 px/m (still 32 m), 16 + 16 = 32 tokens of 128.
+CPU = Config(
+    name="cpu",
+    camera=CameraConfig(height=64, width=256, camera_width_px=256 * 320 / 704),
+    lidar=LidarConfig(bev_size=128, pixels_per_meter=4.0, max_points=4096, pillar_features=16),
+    model=ModelConfig(
+        stem_width=16,
+        stage_widths=(24, 48),
+        stage_depths=(1, 2),
+        group_width=8,
+        norm_groups=8,
+        feature_dim=128,
+        mbt_dim=128,
+        mbt_heads=4,
+        mbt_depth_bins=(10, 5),
+        mbt_polar_columns=(64, 64),
+        mbt_fusion_grid=(16, 0),
+        plain_image_anchors=(2, 8),
+        plain_bev_anchors=(4, 4),
+        token_dim=128,
+        vit_layers=4,
+        vit_heads=4,
+        decoder_dim=128,
+        decoder_layers=2,
+        decoder_heads=4,
+        waypoint_token_dim=16,
+        head_channels=32,
+        perception_stride=2,
+        bev_label_size=32,
+    ),
+)
+
+# For tests: 32x128 image, 64x64 BEV at 2 px/m, 4 + 4 = 8 tokens of 32.
+TINY = Config(
+    name="tiny",
+    camera=CameraConfig(height=32, width=128, camera_width_px=128 * 320 / 704),
+    lidar=LidarConfig(bev_size=64, pixels_per_meter=2.0, max_points=512, pillar_features=8),
+    model=ModelConfig(
+        stem_width=8,
+        stage_widths=(8, 16),
+        stage_depths=(1, 1),
+        group_width=8,
+        norm_groups=4,
+        se_ratio=0.25,
+        feature_dim=32,
+        mbt_dim=32,
+        mbt_heads=2,
+        mbt_column_layers=1,
+        mbt_depth_bins=(5, 3),
+        mbt_polar_columns=(32, 32),
+        mbt_fusion_grid=(0, 0),
+        plain_image_anchors=(2, 8),
+        plain_bev_anchors=(4, 4),
+        token_dim=32,
+        vit_layers=2,
+        vit_heads=2,
+        decoder_dim=32,
+        decoder_layers=1,
+        decoder_heads=2,
+        waypoint_hidden=32,
+        waypoint_token_dim=8,
+        head_channels=16,
+        perception_stride=2,
+        bev_label_size=16,
+    ),
+    loss=LossConfig(),
+    optimizer=OptimizerConfig(learning_rate=1e-3),
+)
+
+PRESETS: dict[str, Config] = {"paper": PAPER, "cpu": CPU, "tiny": TINY}
+
+# The paper's ablation table (Sec. "Ablation Study on Performance") as data.
+VARIANTS: dict[str, tuple[str, ...]] = {
+    "maskfuser": (),
+    # TransFuser-like baseline: plain attention between the grids, pooled-sum late fusion.
+    "transfuser": ("model.early_fusion='plain'", "model.late_fusion='cnn'"),
+    "mbt_cnn": ("model.late_fusion='cnn'",),
+    "mbt_vit_separate": ("model.late_fusion='vit_separate'",),
+    "plain_vit_shared": ("model.early_fusion='plain'",),
+    "plain_vit_separate": ("model.early_fusion='plain'", "model.late_fusion='vit_separate'"),
+    "none_vit_separate": ("model.early_fusion='none'", "model.late_fusion='vit_separate'"),
+    "none_cnn": ("model.early_fusion='none'", "model.late_fusion='cnn'"),
+    "image_only": ("model.modalities='camera'", "model.early_fusion='none'"),
+}
+
+
+def get_config(name: str = "paper", variant: str = "maskfuser", overrides: Sequence[str] = ()) -> Config:
+  """Returns the validated preset `name` with an ablation `variant` and `overrides`.
+
+  Args:
+    name: one of `PRESETS` ('paper', 'cpu', 'tiny').
+    variant: one of `VARIANTS` ('maskfuser', 'transfuser', 'image_only', ...).
+    overrides: dotted assignments such as `"model.vit_layers=2"`.
+
+  Raises:
+    ConfigError: unknown name or variant, or a bad override or field value.
+  """
+  if name not in PRESETS:
+    raise ConfigError(f"unknown config {name!r}; choose one of {sorted(PRESETS)}")
+  if variant not in VARIANTS:
+    raise ConfigError(f"unknown variant {variant!r}; choose one of {sorted(VARIANTS)}")
+  config = apply_overrides(PRESETS[name], (*VARIANTS[variant], *overrides))
+  return config.validate()
