@@ -107,7 +107,8 @@ class LidarConfig:
 class ModelConfig:
   """Sizes and switches of the MaskFuser network (paper Sec. III)."""
 
-  # Modalities: 'camera_lidar' is MaskFuser; 'camera' the image-only variant.
+  # Modalities: 'camera_lidar' is MaskFuser; 'camera' the image-only variant, whose
+  # LiDAR branch reads a fixed coordinate grid instead of LiDAR (Latent TransFuser).
   modalities: Literal["camera_lidar", "camera"] = "camera_lidar"
   # CNN trunks (RegNetY-style). Both branches use the same widths.
   stem_width: int = 32
@@ -162,10 +163,6 @@ class ModelConfig:
     _check(
         self.late_fusion in ("cnn", "vit_separate", "vit_shared"),
         f"model.late_fusion must be cnn|vit_separate|vit_shared, got {self.late_fusion!r}",
-    )
-    _check(
-        self.modalities == "camera_lidar" or self.early_fusion == "none",
-        f"model.modalities='camera' needs model.early_fusion='none', got {self.early_fusion!r}",
     )
     for name in ("token_dim", "mbt_dim", "decoder_dim"):
       heads = {"token_dim": self.vit_heads, "mbt_dim": self.mbt_heads, "decoder_dim": self.decoder_heads}[name]

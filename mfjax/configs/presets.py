@@ -99,7 +99,7 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "plain_vit_separate": ("model.early_fusion='plain'", "model.late_fusion='vit_separate'"),
     "none_vit_separate": ("model.early_fusion='none'", "model.late_fusion='vit_separate'"),
     "none_cnn": ("model.early_fusion='none'", "model.late_fusion='cnn'"),
-    "image_only": ("model.modalities='camera'", "model.early_fusion='none'"),
+    "image_only": ("model.modalities='camera'",),
 }
 
 

@@ -1,0 +1,40 @@
+"""The training objective: MaskFuser's forward pass and every loss term in one pure function.
+
+    loss, (terms, predictions, aux) = objective(params, model, inputs, labels, rng,
+                                                mask_ratio=0.75, reconstruct=True)
+
+Pretraining passes `labels=None` for unlabeled frames (reconstruction only)
+or labels for the auxiliary tasks; imitation passes labels and
+`reconstruct=False` (mask_ratio > 0 there is the masked-input augmentation).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Optional
+
+import jax
+
+from mfjax.losses import total_loss
+from mfjax.models.maskfuser import MaskFuser, reconstruction_targets, token_grids
+from mfjax.types import Labels, SensorInput
+
+
+def objective(
+    params: Any,
+    model: MaskFuser,
+    inputs: SensorInput,
+    labels: Optional[Labels],
+    rng: Optional[jax.Array],
+    mask_ratio: float = 0.0,
+    reconstruct: bool = False,
+) -> tuple[jax.Array, tuple[dict, Any, dict]]:
+  """Returns (total loss, (unweighted terms, predictions, aux)); differentiable in `params`."""
+  rngs = {} if rng is None else {"masking": rng}
+  predictions, aux = model.apply(params, inputs, mask_ratio, reconstruct, rngs=rngs)
+  targets = masks = None
+  if reconstruct:
+    targets = reconstruction_targets(inputs, model.config)
+    (ih, iw), _ = token_grids(model.config)
+    masks = (aux["mask"][:, : ih * iw], aux["mask"][:, ih * iw :])
+  loss, terms = total_loss(predictions, labels, targets, masks, model.config.loss)
+  return loss, (terms, predictions, aux)

@@ -1,0 +1,95 @@
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from mfjax.configs import PRESETS, VARIANTS, Config, ConfigError, apply_overrides, get_config
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_presets_validate_and_are_hashable(name):
+  config = get_config(name)
+  assert config.name == name
+  assert hash(config) == hash(get_config(name))
+  with pytest.raises(dataclasses.FrozenInstanceError):
+    config.name = "other"  # type: ignore[misc]
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_every_variant_validates(variant):
+  get_config("tiny", variant)
+
+
+def test_paper_preset_has_the_papers_numbers():
+  c = get_config("paper")
+  assert (c.camera.height, c.camera.width) == (160, 704)
+  assert (c.lidar.bev_size, c.lidar.pixels_per_meter) == (256, 8.0)
+  assert c.model.stage_widths == (72, 216) and c.model.feature_dim == 512
+  assert c.model.mbt_depth_bins == (25, 13) and c.model.mbt_polar_columns == (176, 176)
+  assert (c.model.vit_layers, c.model.vit_heads, c.model.token_dim) == (4, 4, 512)
+  assert c.model.decoder_layers == 4 and c.model.waypoint_hidden == 256
+  assert (c.optimizer.learning_rate, c.optimizer.weight_decay) == (1e-4, 0.01)
+  assert c.loss.detection_heatmap == 0.2 and c.loss.waypoints == 1.0
+  # 95 % of the max depth is the paper's ~30.5 m MBT reach.
+  assert abs(c.model.max_depth * c.model.mbt_depth_fractions[1][1] - 30.4) < 0.2
+
+
+def test_config_is_a_valid_jit_static_argument():
+  calls = []
+
+  def f(x, config: Config):
+    calls.append(1)
+    return x * config.model.token_dim
+
+  jitted = jax.jit(f, static_argnums=1)
+  assert jitted(jnp.ones(()), get_config("tiny")) == 32
+  jitted(jnp.ones(()), get_config("tiny"))  # an equal config must hit the cache
+  assert len(calls) == 1
+
+
+def test_overrides_parse_and_coerce():
+  c = apply_overrides(get_config("tiny"), ["model.vit_layers=3", "loss.bev=1", "model.early_fusion=plain", "model.mbt_depth_bins=[4, 2]"])
+  assert c.model.vit_layers == 3
+  assert c.loss.bev == 1.0 and isinstance(c.loss.bev, float)
+  assert c.model.early_fusion == "plain"
+  assert c.model.mbt_depth_bins == (4, 2)
+  assert apply_overrides(c, ["--loss.norm_pix_loss=True"]).loss.norm_pix_loss is True
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("model.vit_layer=3", "no field 'vit_layer'"),
+        ("model.vit_layers=2.5", "expected a int"),
+        ("model=3", "is a section"),
+        ("model.mbt_depth_bins=(1, 2, 3)", "expected 2 values"),
+        ("novalue", "must look like"),
+        ("loss.norm_pix_loss=1", "True or False"),
+    ],
+)
+def test_bad_overrides_name_the_problem(override, message):
+  with pytest.raises(ConfigError, match=message):
+    apply_overrides(get_config("tiny"), [override])
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("model.early_fusion='mbtt'", "early_fusion"),
+        ("model.vit_heads=3", "not divisible"),
+        ("camera.height=100", "divisible"),
+        ("model.mbt_fusion_grid=(3, 0)", "mbt_fusion_grid"),
+        ("loss.bev=-1.0", "loss.bev"),
+    ],
+)
+def test_bad_field_values_are_rejected(override, message):
+  with pytest.raises(ConfigError, match=message):
+    get_config("tiny", overrides=[override])
+
+
+def test_unknown_names_are_rejected():
+  with pytest.raises(ConfigError, match="unknown config"):
+    get_config("huge")
+  with pytest.raises(ConfigError, match="unknown variant"):
+    get_config("tiny", "swin")

@@ -1,0 +1,47 @@
+"""patchify / unpatchify: MAE order, exact inverse, clear errors."""
+
+import numpy as np
+import pytest
+
+from mfjax.layers.patches import patchify, unpatchify
+
+
+def _numpy_patchify(images, p):
+  b, height, width, c = images.shape
+  out = []
+  for i in range(height // p):
+    for j in range(width // p):
+      patch = images[:, i * p:(i + 1) * p, j * p:(j + 1) * p, :]  # [B, p, q, C]
+      out.append(patch.reshape(b, -1))  # (p, q, c) order
+  return np.stack(out, axis=1)
+
+
+def test_patchify_matches_numpy_loop_and_round_trips():
+  images = np.random.default_rng(0).normal(size=(2, 8, 12, 3)).astype(np.float32)
+  patches = np.asarray(patchify(images, 4))
+  assert patches.shape == (2, 6, 48)
+  np.testing.assert_array_equal(patches, _numpy_patchify(images, 4))
+  back = np.asarray(unpatchify(patches, 4, (2, 3), 3))
+  np.testing.assert_array_equal(back, images)
+
+
+def test_patch_order_is_row_major_with_channels_last():
+  # Value encodes (row, col, channel) so the order is checked explicitly.
+  rows, cols, chans = np.meshgrid(np.arange(4), np.arange(6), np.arange(2), indexing="ij")
+  images = (100 * rows + 10 * cols + chans)[None].astype(np.float32)  # [1, 4, 6, 2]
+  patches = np.asarray(patchify(images, 2))  # [1, 6, 8]
+  # Patch 1 is grid cell (0, 1): pixels rows 0-1, cols 2-3.
+  np.testing.assert_array_equal(patches[0, 1], [20, 21, 30, 31, 120, 121, 130, 131])
+  # Patch 3 is grid cell (1, 0).
+  assert patches[0, 3, 0] == 200
+
+
+def test_errors_on_bad_shapes():
+  with pytest.raises(ValueError, match="not divisible"):
+    patchify(np.zeros((1, 10, 12, 3)), 4)
+  with pytest.raises(ValueError, match="B, H, W, C"):
+    patchify(np.zeros((10, 12, 3)), 4)
+  with pytest.raises(ValueError, match="do not fill"):
+    unpatchify(np.zeros((1, 5, 48)), 4, (2, 3), 3)
+  with pytest.raises(ValueError, match="patch length"):
+    unpatchify(np.zeros((1, 6, 47)), 4, (2, 3), 3)
