@@ -101,3 +101,15 @@ def test_tiny_forward_is_finite_and_differentiable():
     # The tiny preset's SE has 2 hidden ReLU units on positive inputs; both can be off at init.
     if "'se'" not in name:
       assert np.any(grad != 0), f"zero gradient at {name}"
+
+
+def test_dense_grouped_conv_equals_native():
+  """The block-diagonal 'dense' implementation computes exactly XLA's grouped convolution."""
+  from mfjax.models.backbone import GroupedConv
+
+  x = jax.random.normal(jax.random.key(0), (2, 9, 11, 12))
+  native = GroupedConv(18, 3, stride=2, groups=3, implementation="native")
+  dense = GroupedConv(18, 3, stride=2, groups=3, implementation="dense")
+  params = native.init(jax.random.key(1), x)
+  assert params["params"]["kernel"].shape == (3, 3, 4, 18)
+  np.testing.assert_allclose(dense.apply(params, x), native.apply(params, x), rtol=1e-5, atol=1e-5)

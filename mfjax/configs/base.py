@@ -115,6 +115,7 @@ class ModelConfig:
   stage_widths: tuple[int, int] = (72, 216)  # channels after stage 1 and 2
   stage_depths: tuple[int, int] = (2, 5)  # blocks per stage (RegNetY-3.2GF)
   group_width: int = 24  # channels per group of the 3x3 grouped conv
+  grouped_conv: Literal["native", "dense"] = "native"  # 'dense' is faster on XLA CPU, same params
   se_ratio: float = 0.25  # squeeze-excitation ratio; 0 disables it
   norm_groups: int = 8  # GroupNorm groups (the paper disables batch norm)
   feature_dim: int = 512  # channels of both final maps
@@ -175,6 +176,7 @@ class ModelConfig:
     for lo, hi in self.mbt_depth_fractions:
       _check(0.0 <= lo < hi <= 1.0, f"model.mbt_depth_fractions must be increasing in [0, 1], got {self.mbt_depth_fractions}")
     _check(self.dtype in ("float32", "bfloat16"), f"model.dtype must be float32 or bfloat16, got {self.dtype!r}")
+    _check(self.grouped_conv in ("native", "dense"), f"model.grouped_conv must be native or dense, got {self.grouped_conv!r}")
 
 
 @dataclasses.dataclass(frozen=True)

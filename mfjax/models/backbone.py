@@ -53,6 +53,43 @@ def _conv(features: int, kernel: int, stride: int = 1, groups: int = 1, dtype: D
   )
 
 
+class GroupedConv(nn.Module):
+  """Bias-free k x k grouped convolution with two equivalent implementations.
+
+  The kernel parameter is [k, k, C_in / groups, C_out], as `nn.Conv` with
+  `feature_group_count=groups` stores it, so checkpoints do not depend on the
+  implementation. 'native' calls XLA's grouped convolution; 'dense' expands the
+  kernel to its block-diagonal [k, k, C_in, C_out] form and runs one dense
+  convolution: `groups` times the FLOPs, but several times faster on XLA CPU,
+  whose grouped convolutions are slow (experiments/bench_model.py).
+  """
+
+  features: int
+  kernel: int = 3
+  stride: int = 1
+  groups: int = 1
+  implementation: str = "native"  # 'native' | 'dense'
+  dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    c_in, g, k = x.shape[-1], self.groups, self.kernel
+    if c_in % g or self.features % g:
+      raise ValueError(f"{g} groups do not divide {c_in} input / {self.features} output channels")
+    kernel = self.param("kernel", conv_init, (k, k, c_in // g, self.features), jnp.float32).astype(self.dtype)
+    if self.implementation == "dense" and g > 1:
+      blocks = kernel.reshape(k, k, c_in // g, g, self.features // g)  # [k, k, Cin/g, g, Cout/g]
+      kernel = jnp.einsum("hwcgo,Gg->hwGcgo", blocks, jnp.eye(g, dtype=kernel.dtype)).reshape(k, k, c_in, self.features)
+      g = 1
+    elif self.implementation not in ("native", "dense"):
+      raise ValueError(f"grouped conv implementation must be 'native' or 'dense', got {self.implementation!r}")
+    pad = k // 2
+    return jax.lax.conv_general_dilated(
+        x.astype(self.dtype), kernel, (self.stride, self.stride), ((pad, pad), (pad, pad)),
+        dimension_numbers=("NHWC", "HWIO", "NHWC"), feature_group_count=g,
+    )  # [B, H/s, W/s, C_out]
+
+
 def _norm(groups: int, dtype: Dtype, name: str | None = None) -> nn.GroupNorm:
   return nn.GroupNorm(num_groups=groups, dtype=dtype, param_dtype=jnp.float32, name=name)
 
@@ -101,6 +138,7 @@ class RegNetBlock(nn.Module):
   se_ratio: float = 0.25  # relative to the block's input width; 0 disables SE
   norm_groups: int = 8
   stride: int = 1
+  grouped_conv: str = "native"  # GroupedConv implementation: 'native' | 'dense'
   dtype: Dtype = jnp.float32
 
   @nn.compact
@@ -109,7 +147,7 @@ class RegNetBlock(nn.Module):
     groups = self.width // self.group_width
     y = _conv(self.width, 1, dtype=self.dtype, name="conv1")(x)  # [B, H, W, width]
     y = nn.relu(_norm(self.norm_groups, self.dtype, name="norm1")(y))
-    y = _conv(self.width, 3, stride=self.stride, groups=groups, dtype=self.dtype, name="conv2")(y)  # [B, H/s, W/s, width]
+    y = GroupedConv(self.width, 3, self.stride, groups, self.grouped_conv, self.dtype, name="conv2")(y)  # [B, H/s, W/s, width]
     y = nn.relu(_norm(self.norm_groups, self.dtype, name="norm2")(y))
     if self.se_ratio > 0:
       hidden = max(1, int(round(self.se_ratio * in_width)))
@@ -135,6 +173,7 @@ class RegNetStage(nn.Module):
   se_ratio: float = 0.25
   norm_groups: int = 8
   stride: int = 2  # applied in the first block
+  grouped_conv: str = "native"  # GroupedConv implementation: 'native' | 'dense'
   dtype: Dtype = jnp.float32
 
   @nn.compact
@@ -146,6 +185,7 @@ class RegNetStage(nn.Module):
           se_ratio=self.se_ratio,
           norm_groups=self.norm_groups,
           stride=self.stride if index == 0 else 1,
+          grouped_conv=self.grouped_conv,
           dtype=self.dtype,
           name=f"block{index}",
       )(x)  # [B, H/stride, W/stride, width]
@@ -161,6 +201,7 @@ def stage_kwargs(config: ModelConfig, stage: int) -> dict[str, Any]:
       se_ratio=config.se_ratio,
       norm_groups=config.norm_groups,
       stride=2,
+      grouped_conv=config.grouped_conv,
       dtype=jnp.dtype(config.dtype),
   )
 

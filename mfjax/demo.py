@@ -1,0 +1,94 @@
+"""A short, real demonstration of the MaskFuser network (the Quickstart's main job for now).
+
+`run_model_demo(config)`:
+  1. builds MaskFuser from the config and reports its parameter count, token
+     layout and MBT polar grids;
+  2. runs the driving forward pass (mask_ratio 0) and a masked pretraining
+     forward pass (MAE decoder, 75 % of tokens removed) on a synthetic batch;
+  3. fits one synthetic batch for `steps` AdamW steps of the pretraining
+     objective (reconstruction + every auxiliary loss) inside one jitted
+     `lax.scan`, and reports each loss term at the start and the end;
+  4. writes pictures: the MBT polar-ray gather geometry and the MAE mask.
+
+The batch is synthetic (`mfjax.synthetic`): noise images with consistent
+labels. The driving world and its sensors replace it in later stages.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import jax
+import numpy as np
+import optax
+
+from mfjax.configs import Config
+from mfjax.models import MaskFuser, num_tokens, polar_grids, token_grids
+from mfjax.objective import objective
+from mfjax.synthetic import random_batch
+from mfjax.viz import plot_masking, plot_mbt_geometry
+
+
+def run_model_demo(config: Config, steps: int = 30, batch_size: int = 4, mask_ratio: float = 0.75,
+                   out_dir: str = "outputs/model_demo", seed: int = 0, log=print) -> dict:
+  """Runs the demo and returns a summary dict (also written to out_dir/summary.json)."""
+  config.validate()
+  os.makedirs(out_dir, exist_ok=True)
+  model = MaskFuser(config)
+  k_data, k_init, k_mask = jax.random.split(jax.random.key(seed), 3)
+  inputs, labels = random_batch(k_data, config, batch_size)
+  start = time.perf_counter()
+  params = jax.jit(lambda x: model.init({"params": k_init, "masking": k_mask}, x, mask_ratio, True))(inputs)
+  n_params = sum(x.size for x in jax.tree.leaves(params))
+  (ih, iw), (bh, bw) = token_grids(config)
+  log(f"MaskFuser '{config.name}': {n_params / 1e6:.2f} M parameters (with the MAE decoder); "
+      f"early fusion {config.model.early_fusion}, late fusion {config.model.late_fusion}")
+  log(f"tokens: camera {ih}x{iw} + BEV {bh}x{bw} = {num_tokens(config)} of width {config.model.token_dim}")
+  for stage, grid in enumerate(polar_grids(config)):
+    log(f"MBT stage {stage + 1}: polar map {grid.num_bins} depth bins x {grid.num_columns} columns, "
+        f"{grid.min_range:.1f}-{grid.max_range:.1f} m")
+
+  drive = jax.jit(lambda p, x: model.apply(p, x))
+  predictions, _ = drive(params, inputs)
+  log(f"driving forward: waypoints {predictions.waypoints.shape}, depth {predictions.depth.shape}, "
+      f"semantics {predictions.semantics.shape}, BEV {predictions.bev.shape}, heatmap {predictions.heatmap.shape}")
+
+  optimizer = optax.adamw(config.optimizer.learning_rate * 10, b1=config.optimizer.b1, b2=config.optimizer.b2,
+                          weight_decay=config.optimizer.weight_decay)
+
+  def step(carry, rng):
+    params, opt_state = carry
+    grads, terms = jax.grad(lambda p: objective(p, model, inputs, labels, rng, mask_ratio, True)[0:2], has_aux=True)(params)
+    updates, opt_state = optimizer.update(grads, opt_state, params)
+    return (optax.apply_updates(params, updates), opt_state), terms[0]
+
+  @jax.jit
+  def fit(params):
+    rngs = jax.random.split(jax.random.key(seed + 1), steps)
+    (params, _), terms = jax.lax.scan(step, (params, optimizer.init(params)), rngs)
+    return params, terms
+
+  params, terms = fit(params)
+  terms = {name: np.asarray(value) for name, value in jax.device_get(terms).items()}
+  elapsed = time.perf_counter() - start
+  log(f"{steps} pretraining steps on one synthetic batch of {batch_size} (mask {100 * mask_ratio:.0f} %):")
+  for name, curve in sorted(terms.items()):
+    log(f"  {name:22s} {curve[0]:9.4f} -> {curve[-1]:9.4f}")
+
+  _, aux = jax.jit(lambda p, x, k: model.apply(p, x, mask_ratio, True, rngs={"masking": k}))(params, inputs, k_mask)
+  pictures = [
+      plot_mbt_geometry(config, os.path.join(out_dir, "mbt_geometry.png")),
+      plot_masking(config, np.asarray(inputs.image[0]), np.asarray(inputs.lidar_bev[0]), np.asarray(aux["mask"][0]),
+                   os.path.join(out_dir, "masking.png")),
+  ]
+  summary = {
+      "config": config.name, "parameters": int(n_params), "tokens": num_tokens(config), "steps": steps,
+      "loss_first": {k: float(v[0]) for k, v in terms.items()}, "loss_last": {k: float(v[-1]) for k, v in terms.items()},
+      "seconds": elapsed, "pictures": pictures,
+  }
+  with open(os.path.join(out_dir, "summary.json"), "w") as f:
+    json.dump(summary, f, indent=2)
+  log(f"wrote {', '.join(pictures)} and {os.path.join(out_dir, 'summary.json')} ({elapsed:.0f} s in all)")
+  return summary
