@@ -3,8 +3,9 @@
 `run_model_demo(config)`:
   1. builds MaskFuser from the config and reports its parameter count, token
      layout and MBT polar grids;
-  2. runs the driving forward pass (mask_ratio 0) and a masked pretraining
-     forward pass (MAE decoder, 75 % of tokens removed) on a synthetic batch;
+  2. traces the driving forward pass (mask_ratio 0) and runs a masked
+     pretraining forward pass (MAE decoder, 75 % of tokens removed) on a
+     synthetic batch;
   3. fits one synthetic batch for `steps` AdamW steps of the pretraining
      objective (reconstruction + every auxiliary loss) inside one jitted
      `lax.scan`, and reports each loss term at the start and the end;
@@ -16,6 +17,7 @@ labels. The driving world and its sensors replace it in later stages.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -28,6 +30,7 @@ from mfjax.configs import Config
 from mfjax.models import MaskFuser, num_tokens, polar_grids, token_grids
 from mfjax.objective import objective
 from mfjax.synthetic import random_batch
+from mfjax.train.optimizer import make_optimizer
 from mfjax.viz import plot_masking, plot_mbt_geometry
 
 
@@ -35,12 +38,14 @@ def run_model_demo(config: Config, steps: int = 30, batch_size: int = 4, mask_ra
                    out_dir: str = "outputs/model_demo", seed: int = 0, log=print) -> dict:
   """Runs the demo and returns a summary dict (also written to out_dir/summary.json)."""
   config.validate()
+  reconstruct = config.model.late_fusion != "cnn"  # the CNN late fusion has no tokens to mask
+  mask_ratio = mask_ratio if reconstruct else 0.0
   os.makedirs(out_dir, exist_ok=True)
   model = MaskFuser(config)
   k_data, k_init, k_mask = jax.random.split(jax.random.key(seed), 3)
   inputs, labels = random_batch(k_data, config, batch_size)
   start = time.perf_counter()
-  params = jax.jit(lambda x: model.init({"params": k_init, "masking": k_mask}, x, mask_ratio, True))(inputs)
+  params = jax.jit(lambda x: model.init({"params": k_init, "masking": k_mask}, x, mask_ratio, reconstruct))(inputs)
   n_params = sum(x.size for x in jax.tree.leaves(params))
   (ih, iw), (bh, bw) = token_grids(config)
   log(f"MaskFuser '{config.name}': {n_params / 1e6:.2f} M parameters (with the MAE decoder); "
@@ -50,17 +55,23 @@ def run_model_demo(config: Config, steps: int = 30, batch_size: int = 4, mask_ra
     log(f"MBT stage {stage + 1}: polar map {grid.num_bins} depth bins x {grid.num_columns} columns, "
         f"{grid.min_range:.1f}-{grid.max_range:.1f} m")
 
-  drive = jax.jit(lambda p, x: model.apply(p, x))
-  predictions, _ = drive(params, inputs)
-  log(f"driving forward: waypoints {predictions.waypoints.shape}, depth {predictions.depth.shape}, "
+  predictions, _ = jax.eval_shape(lambda p, x: model.apply(p, x), params, inputs)  # driving mode, shapes only
+  log(f"driving mode (mask_ratio 0): waypoints {predictions.waypoints.shape}, depth {predictions.depth.shape}, "
       f"semantics {predictions.semantics.shape}, BEV {predictions.bev.shape}, heatmap {predictions.heatmap.shape}")
+  masked, aux = jax.jit(lambda p, x, k: model.apply(p, x, mask_ratio, reconstruct, rngs={"masking": k}))(params, inputs, k_mask)
+  if reconstruct:
+    lidar = masked.reconstruction_lidar
+    log(f"pretraining mode (mask {100 * mask_ratio:.0f} %): {aux['visible'].shape[1]} of {num_tokens(config)} tokens "
+        f"encoded, camera reconstruction {masked.reconstruction_image.shape}, "
+        f"LiDAR reconstruction {None if lidar is None else lidar.shape}")
 
-  optimizer = optax.adamw(config.optimizer.learning_rate * 10, b1=config.optimizer.b1, b2=config.optimizer.b2,
-                          weight_decay=config.optimizer.weight_decay)
+  # The paper's AdamW, at a learning rate of at least 1e-3 so that a few steps show the losses move.
+  demo_optimizer = dataclasses.replace(config.optimizer, learning_rate=max(config.optimizer.learning_rate, 1e-3))
+  optimizer = make_optimizer(demo_optimizer, max(steps, 1))
 
   def step(carry, rng):
     params, opt_state = carry
-    grads, terms = jax.grad(lambda p: objective(p, model, inputs, labels, rng, mask_ratio, True)[0:2], has_aux=True)(params)
+    grads, terms = jax.grad(lambda p: objective(p, model, inputs, labels, rng, mask_ratio, reconstruct)[0:2], has_aux=True)(params)
     updates, opt_state = optimizer.update(grads, opt_state, params)
     return (optax.apply_updates(params, updates), opt_state), terms[0]
 
@@ -73,16 +84,14 @@ def run_model_demo(config: Config, steps: int = 30, batch_size: int = 4, mask_ra
   params, terms = fit(params)
   terms = {name: np.asarray(value) for name, value in jax.device_get(terms).items()}
   elapsed = time.perf_counter() - start
-  log(f"{steps} pretraining steps on one synthetic batch of {batch_size} (mask {100 * mask_ratio:.0f} %):")
+  log(f"{steps} {'pretraining' if reconstruct else 'imitation'} steps on one synthetic batch of {batch_size} (mask {100 * mask_ratio:.0f} %):")
   for name, curve in sorted(terms.items()):
     log(f"  {name:22s} {curve[0]:9.4f} -> {curve[-1]:9.4f}")
 
-  _, aux = jax.jit(lambda p, x, k: model.apply(p, x, mask_ratio, True, rngs={"masking": k}))(params, inputs, k_mask)
-  pictures = [
-      plot_mbt_geometry(config, os.path.join(out_dir, "mbt_geometry.png")),
-      plot_masking(config, np.asarray(inputs.image[0]), np.asarray(inputs.lidar_bev[0]), np.asarray(aux["mask"][0]),
-                   os.path.join(out_dir, "masking.png")),
-  ]
+  pictures = [plot_mbt_geometry(config, os.path.join(out_dir, "mbt_geometry.png"))]
+  if reconstruct:
+    pictures.append(plot_masking(config, np.asarray(inputs.image[0]), np.asarray(inputs.lidar_bev[0]),
+                                 np.asarray(aux["mask"][0]), os.path.join(out_dir, "masking.png")))
   summary = {
       "config": config.name, "parameters": int(n_params), "tokens": num_tokens(config), "steps": steps,
       "loss_first": {k: float(v[0]) for k, v in terms.items()}, "loss_last": {k: float(v[-1]) for k, v in terms.items()},

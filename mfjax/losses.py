@@ -13,6 +13,11 @@ Pretraining"; reductions follow TransFuser 2022 and MAE):
   reconstruction_*     MAE MSE: per-patch mean, averaged over removed tokens.
 Every normaliser is clamped at 1 (or guarded), so zero centres or zero masked
 tokens give finite losses. Inputs are cast to float32.
+
+Data parallelism: with `axis_name` set (inside shard_map / pmap), every
+count normaliser is the mean of the per-device counts over that axis, so that
+the mean over devices of the per-device losses (what `lax.pmean` of the
+gradients computes) equals the loss of the whole global batch exactly.
 """
 
 from __future__ import annotations
@@ -36,6 +41,13 @@ def _f32(x: jax.Array) -> jax.Array:
   return jnp.asarray(x, jnp.float32)
 
 
+def _normaliser(count: jax.Array, axis_name: Optional[str], floor: float) -> jax.Array:
+  """max(count, floor), with count averaged over the data axis when there is one."""
+  if axis_name is not None:
+    count = jax.lax.pmean(count, axis_name)
+  return jnp.maximum(count, floor)
+
+
 def _cross_entropy(logits: jax.Array, labels: jax.Array) -> jax.Array:
   """logits [..., C], int labels [...] -> per-element CE [...]."""
   log_probs = jax.nn.log_softmax(_f32(logits), axis=-1)  # [..., C]
@@ -57,7 +69,7 @@ def semantic_ce(logits: jax.Array, labels: jax.Array) -> jax.Array:
   return jnp.mean(_cross_entropy(logits, labels))
 
 
-def bev_ce(logits: jax.Array, labels: jax.Array, class_weights: tuple[float, ...]) -> jax.Array:
+def bev_ce(logits: jax.Array, labels: jax.Array, class_weights: tuple[float, ...], axis_name: Optional[str] = None) -> jax.Array:
   """Class-weighted CE like torch `F.cross_entropy(weight=w)`: sum w[y] ce / sum w[y].
 
   Args:
@@ -67,11 +79,12 @@ def bev_ce(logits: jax.Array, labels: jax.Array, class_weights: tuple[float, ...
   """
   weights = jnp.asarray(class_weights, jnp.float32)[labels]  # [B, s, s]
   ce = _cross_entropy(logits, labels)  # [B, s, s]
-  return jnp.sum(weights * ce) / jnp.maximum(jnp.sum(weights), 1e-12)
+  return jnp.sum(weights * ce) / _normaliser(jnp.sum(weights), axis_name, 1e-12)
 
 
 def centernet_focal(
-    heatmap_logits: jax.Array, heatmap_target: jax.Array, alpha: float = 2.0, beta: float = 4.0
+    heatmap_logits: jax.Array, heatmap_target: jax.Array, alpha: float = 2.0, beta: float = 4.0,
+    axis_name: Optional[str] = None,
 ) -> jax.Array:
   """CenterNet's Gaussian focal loss (mmdet `gaussian_focal_loss`), summed / centres.
 
@@ -88,10 +101,12 @@ def centernet_focal(
   positive = (target >= POSITIVE_THRESHOLD).astype(jnp.float32)  # [B, s, s]
   pos_loss = -jax.nn.log_sigmoid(logits) * (1.0 - p) ** alpha * positive  # [B, s, s]
   neg_loss = -jax.nn.log_sigmoid(-logits) * p**alpha * (1.0 - target) ** beta * (1.0 - positive)  # [B, s, s]
-  return jnp.sum(pos_loss + neg_loss) / jnp.maximum(jnp.sum(positive), 1.0)
+  return jnp.sum(pos_loss + neg_loss) / _normaliser(jnp.sum(positive), axis_name, 1.0)
 
 
-def yaw_ce_at_centres(yaw_logits: jax.Array, yaw_class: jax.Array, center_mask: jax.Array) -> jax.Array:
+def yaw_ce_at_centres(
+    yaw_logits: jax.Array, yaw_class: jax.Array, center_mask: jax.Array, axis_name: Optional[str] = None
+) -> jax.Array:
   """Yaw-bin CE at centre cells / max(1, centres).
 
   Args:
@@ -99,10 +114,12 @@ def yaw_ce_at_centres(yaw_logits: jax.Array, yaw_class: jax.Array, center_mask: 
   """
   mask = _f32(center_mask)
   ce = _cross_entropy(yaw_logits, yaw_class)  # [B, s, s]
-  return jnp.sum(ce * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+  return jnp.sum(ce * mask) / _normaliser(jnp.sum(mask), axis_name, 1.0)
 
 
-def regression_l1_at_centres(pred: jax.Array, target: jax.Array, center_mask: jax.Array) -> jax.Array:
+def regression_l1_at_centres(
+    pred: jax.Array, target: jax.Array, center_mask: jax.Array, axis_name: Optional[str] = None
+) -> jax.Array:
   """Box regression L1 at centre cells / max(1, centres).
 
   = mean L1 of size (2, m) + mean L1 of offset (2, cells) + L1 of the yaw
@@ -115,7 +132,7 @@ def regression_l1_at_centres(pred: jax.Array, target: jax.Array, center_mask: ja
   mask = _f32(center_mask)
   weights = jnp.asarray(REGRESSION_CHANNEL_WEIGHTS, jnp.float32)  # [5]
   l1 = jnp.einsum("bijc,c->bij", jnp.abs(_f32(pred) - _f32(target)), weights)  # [B, s, s]
-  return jnp.sum(l1 * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+  return jnp.sum(l1 * mask) / _normaliser(jnp.sum(mask), axis_name, 1.0)
 
 
 def reconstruction_mse(
@@ -124,6 +141,7 @@ def reconstruction_mse(
     mask: Optional[jax.Array] = None,
     masked_only: bool = True,
     norm_pix: bool = False,
+    axis_name: Optional[str] = None,
 ) -> jax.Array:
   """MAE reconstruction loss.
 
@@ -150,7 +168,7 @@ def reconstruction_mse(
   if mask is None:
     raise ValueError("reconstruction_mse: masked_only=True needs a mask")
   mask = _f32(mask)
-  return jnp.sum(per_patch * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+  return jnp.sum(per_patch * mask) / _normaliser(jnp.sum(mask), axis_name, 1.0)
 
 
 def total_loss(
@@ -159,6 +177,7 @@ def total_loss(
     reconstruction_targets: Optional[tuple[jax.Array, jax.Array]],
     masks: Optional[tuple[jax.Array, jax.Array]],
     loss_config: LossConfig,
+    axis_name: Optional[str] = None,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
   """Weighted sum of every term that the inputs allow.
 
@@ -167,7 +186,8 @@ def total_loss(
   (image_patches [B, Ni, Pi], lidar_patches [B, Nl, Pl]) is given and
   `pred.reconstruction_*` is not None. `masks` = (mask_image [B, Ni],
   mask_lidar [B, Nl]) (1 = removed); with `masks=None` the reconstruction is
-  averaged over all tokens (nothing was masked).
+  averaged over all tokens (nothing was masked). `axis_name`: the data axis
+  when called per device (see the module docstring).
 
   Returns:
     (total, terms): total is sum_i weight_i * term_i with weights from the
@@ -183,16 +203,16 @@ def total_loss(
     if pred.semantics is not None:
       terms["semantics"] = semantic_ce(pred.semantics, labels.semantics)
     if pred.bev is not None:
-      terms["bev"] = bev_ce(pred.bev, labels.bev, loss_config.bev_class_weights)
+      terms["bev"] = bev_ce(pred.bev, labels.bev, loss_config.bev_class_weights, axis_name)
     if pred.heatmap is not None:
       terms["detection_heatmap"] = centernet_focal(
-          pred.heatmap, labels.heatmap, loss_config.focal_alpha, loss_config.focal_beta
+          pred.heatmap, labels.heatmap, loss_config.focal_alpha, loss_config.focal_beta, axis_name
       )
     if pred.yaw_class is not None:
-      terms["detection_yaw"] = yaw_ce_at_centres(pred.yaw_class, labels.yaw_class, labels.center_mask)
+      terms["detection_yaw"] = yaw_ce_at_centres(pred.yaw_class, labels.yaw_class, labels.center_mask, axis_name)
     if pred.box_regression is not None:
       terms["detection_regression"] = regression_l1_at_centres(
-          pred.box_regression, labels.box_regression, labels.center_mask
+          pred.box_regression, labels.box_regression, labels.center_mask, axis_name
       )
   if reconstruction_targets is not None:
     fields = (("reconstruction_image", pred.reconstruction_image), ("reconstruction_lidar", pred.reconstruction_lidar))
@@ -206,6 +226,7 @@ def total_loss(
           mask,
           masked_only=loss_config.reconstruct_masked_only and mask is not None,
           norm_pix=loss_config.norm_pix_loss,
+          axis_name=axis_name,
       )
   total = jnp.zeros((), jnp.float32)
   for name, value in terms.items():

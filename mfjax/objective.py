@@ -27,14 +27,21 @@ def objective(
     rng: Optional[jax.Array],
     mask_ratio: float = 0.0,
     reconstruct: bool = False,
+    mask_noise: Optional[jax.Array] = None,
+    axis_name: Optional[str] = None,
 ) -> tuple[jax.Array, tuple[dict, Any, dict]]:
-  """Returns (total loss, (unweighted terms, predictions, aux)); differentiable in `params`."""
+  """Returns (total loss, (unweighted terms, predictions, aux)); differentiable in `params`.
+
+  `mask_noise` [B, N], when given, fixes the masks instead of `rng`.
+  `axis_name` names the data axis when called per device (loss normalisers
+  are then averaged over it, see `mfjax.losses`).
+  """
   rngs = {} if rng is None else {"masking": rng}
-  predictions, aux = model.apply(params, inputs, mask_ratio, reconstruct, rngs=rngs)
+  predictions, aux = model.apply(params, inputs, mask_ratio, reconstruct, mask_noise, rngs=rngs)
   targets = masks = None
   if reconstruct:
     targets = reconstruction_targets(inputs, model.config)
     (ih, iw), _ = token_grids(model.config)
     masks = (aux["mask"][:, : ih * iw], aux["mask"][:, ih * iw :])
-  loss, terms = total_loss(predictions, labels, targets, masks, model.config.loss)
+  loss, terms = total_loss(predictions, labels, targets, masks, model.config.loss, axis_name)
   return loss, (terms, predictions, aux)

@@ -173,3 +173,14 @@ def test_every_loss_term_falls_when_overfitting_one_batch(tiny_config, tiny_batc
     first, last = float(np.mean(curve[:5])), float(np.mean(curve[-5:]))
     print(f"{name}: {first:.4f} -> {last:.4f}")
     assert last < 0.7 * first, f"{name} did not fall: {first:.4f} -> {last:.4f}"
+
+
+def test_bfloat16_compute_keeps_float32_params(tiny_batch):
+  config = get_config("tiny", overrides=["model.dtype=bfloat16"])
+  model = MaskFuser(config)
+  inputs, _ = tiny_batch
+  params = model.init(jax.random.key(0), inputs)
+  assert {leaf.dtype for leaf in jax.tree.leaves(params)} == {jnp.dtype(jnp.float32)}
+  pred, aux = jax.jit(model.apply)(params, inputs)
+  assert aux["encoded"].dtype == jnp.bfloat16
+  assert pred.waypoints.dtype == jnp.float32 and np.all(np.isfinite(pred.waypoints))

@@ -77,3 +77,18 @@ def test_masked_vit_params_do_not_depend_on_the_ratio():
   assert jax.tree.structure(a) == jax.tree.structure(b)
   out, aux = vit.apply(b, tokens, 0.0)
   assert np.asarray(aux["mask"]).sum() == 0 and out.shape == tokens.shape
+
+
+def test_explicit_noise_fixes_the_mask_and_per_sample_noise_ignores_batch_position():
+  from mfjax.layers import per_sample_noise
+
+  tokens = jax.random.normal(jax.random.key(0), (4, 10, 3))
+  noise = per_sample_noise(jax.random.key(5), jnp.arange(4), 10)
+  _, mask_a, ids_a = random_masking(jax.random.key(1), tokens, 0.5, noise)
+  _, mask_b, ids_b = random_masking(jax.random.key(2), tokens, 0.5, noise)
+  np.testing.assert_array_equal(mask_a, mask_b)
+  np.testing.assert_array_equal(ids_a, ids_b)
+  # Sample 2's noise is the same whether it sits in a batch of 4 or alone in a shard of 2.
+  np.testing.assert_array_equal(per_sample_noise(jax.random.key(5), jnp.arange(2, 4), 10)[0], noise[2])
+  with pytest.raises(ValueError, match="noise has shape"):
+    random_masking(jax.random.key(1), tokens, 0.5, noise[:, :5])

@@ -8,6 +8,7 @@ from mfjax.configs.base import (
     LossConfig,
     ModelConfig,
     OptimizerConfig,
+    TrainConfig,
 )
 from mfjax.configs.overrides import apply_overrides
 from mfjax.configs.presets import PRESETS, VARIANTS, get_config
@@ -21,6 +22,7 @@ __all__ = [
     "ModelConfig",
     "OptimizerConfig",
     "PRESETS",
+    "TrainConfig",
     "VARIANTS",
     "apply_overrides",
     "get_config",

@@ -224,6 +224,29 @@ class OptimizerConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class TrainConfig:
+  """The run: batch, steps, masking, logging and checkpoints (paper: batch 32 x 4 GPUs)."""
+
+  batch_size: int = 128  # global batch, split over the data axis
+  steps: int = 100_000  # gradient steps of the run (the lr decay is placed relative to it)
+  pretrain_mask_ratio: float = 0.75  # MAE pretraining
+  augment_mask_ratio: float = 0.0  # imitation: masked-input augmentation (0 = off)
+  log_every: int = 50  # steps between metric lines
+  checkpoint_every: int = 1000  # steps between checkpoints
+  keep_checkpoints: int = 3  # the last k are kept
+  seed: int = 0
+
+  def validate(self) -> None:
+    _check(self.batch_size > 0, f"train.batch_size must be > 0, got {self.batch_size}")
+    _check(self.steps > 0, f"train.steps must be > 0, got {self.steps}")
+    for name in ("pretrain_mask_ratio", "augment_mask_ratio"):
+      value = getattr(self, name)
+      _check(0.0 <= value < 1.0, f"train.{name} must be in [0, 1), got {value}")
+    for name in ("log_every", "checkpoint_every", "keep_checkpoints"):
+      _check(getattr(self, name) > 0, f"train.{name} must be > 0, got {getattr(self, name)}")
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
   """Everything that defines a model and its losses."""
 
@@ -233,6 +256,7 @@ class Config:
   model: ModelConfig = ModelConfig()
   loss: LossConfig = LossConfig()
   optimizer: OptimizerConfig = OptimizerConfig()
+  train: TrainConfig = TrainConfig()
 
   def validate(self) -> "Config":
     """Checks every field and the shapes they imply; returns self."""
@@ -241,6 +265,7 @@ class Config:
     self.model.validate()
     self.loss.validate()
     self.optimizer.validate()
+    self.train.validate()
     m, cam, lid = self.model, self.camera, self.lidar
     token_px = 8 * m.patch_size  # trunk stride 8, then patch_size cells
     _check(

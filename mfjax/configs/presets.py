@@ -9,7 +9,16 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from mfjax.configs.base import CameraConfig, Config, ConfigError, LidarConfig, LossConfig, ModelConfig, OptimizerConfig
+from mfjax.configs.base import (
+    CameraConfig,
+    Config,
+    ConfigError,
+    LidarConfig,
+    LossConfig,
+    ModelConfig,
+    OptimizerConfig,
+    TrainConfig,
+)
 from mfjax.configs.overrides import apply_overrides
 
 # The paper: 3x160x704 image, 256x256 BEV, RegNetY-3.2GF stages 1-2, MBT with
@@ -30,7 +39,7 @@ CPU = Config(
         grouped_conv="dense",
         norm_groups=8,
         feature_dim=128,
-        mbt_dim=128,
+        mbt_dim=64,
         mbt_heads=4,
         mbt_depth_bins=(10, 5),
         mbt_polar_columns=(64, 64),
@@ -48,6 +57,7 @@ CPU = Config(
         perception_stride=2,
         bev_label_size=32,
     ),
+    train=TrainConfig(batch_size=16, steps=2000, log_every=10, checkpoint_every=200),
 )
 
 # For tests: 32x128 image, 64x64 BEV at 2 px/m, 4 + 4 = 8 tokens of 32.
@@ -86,6 +96,7 @@ TINY = Config(
     ),
     loss=LossConfig(),
     optimizer=OptimizerConfig(learning_rate=1e-3),
+    train=TrainConfig(batch_size=4, steps=4, log_every=1, checkpoint_every=2, keep_checkpoints=2),
 )
 
 PRESETS: dict[str, Config] = {"paper": PAPER, "cpu": CPU, "tiny": TINY}

@@ -10,7 +10,7 @@
 """
 
 from mfjax.layers.attention import MlpBlock, MultiHeadAttention, TransformerBlock, TransformerEncoder
-from mfjax.layers.masking import no_masking, num_kept, random_masking, restore_tokens
+from mfjax.layers.masking import no_masking, num_kept, per_sample_noise, random_masking, restore_tokens
 from mfjax.layers.mbt import MBTAttention
 from mfjax.layers.plain_fusion import PlainFusion
 from mfjax.layers.polar import GatherTable, PolarGrid, bev_to_polar, polar_to_bev, stage_polar_grid
@@ -33,6 +33,7 @@ __all__ = [
     "bev_to_polar",
     "no_masking",
     "num_kept",
+    "per_sample_noise",
     "polar_to_bev",
     "random_masking",
     "restore_tokens",

@@ -27,13 +27,18 @@ def num_kept(length: int, mask_ratio: float) -> int:
   return int(length * (1.0 - mask_ratio))
 
 
-def random_masking(rng: jax.Array, tokens: jax.Array, mask_ratio: float) -> tuple[jax.Array, jax.Array, jax.Array]:
+def random_masking(
+    rng: jax.Array, tokens: jax.Array, mask_ratio: float, noise: jax.Array | None = None
+) -> tuple[jax.Array, jax.Array, jax.Array]:
   """Keeps a random int(L * (1 - mask_ratio)) tokens of each sequence.
 
   Args:
-    rng: PRNG key.
+    rng: PRNG key (unused when `noise` is given).
     tokens: [B, L, D].
     mask_ratio: static Python float in [0, 1).
+    noise: optional [B, L] uniform noise to rank instead of drawing it; a data-
+      parallel step passes per-sample noise so that the masks do not depend on
+      how the batch is split over devices.
 
   Returns:
     visible: [B, len_keep, D], the kept tokens in shuffled order.
@@ -43,7 +48,10 @@ def random_masking(rng: jax.Array, tokens: jax.Array, mask_ratio: float) -> tupl
   """
   batch, length, _ = tokens.shape
   len_keep = num_kept(length, mask_ratio)
-  noise = jax.random.uniform(rng, (batch, length))  # [B, L]
+  if noise is None:
+    noise = jax.random.uniform(rng, (batch, length))  # [B, L]
+  elif noise.shape != (batch, length):
+    raise ValueError(f"masking noise has shape {noise.shape}, expected {(batch, length)}")
   ids_shuffle = jnp.argsort(noise, axis=1).astype(jnp.int32)  # [B, L]
   ids_restore = jnp.argsort(ids_shuffle, axis=1).astype(jnp.int32)  # [B, L]
   ids_keep = ids_shuffle[:, :len_keep]  # [B, len_keep]
@@ -71,6 +79,11 @@ def restore_tokens(visible: jax.Array, mask_token: jax.Array, ids_restore: jax.A
   fill = jnp.broadcast_to(mask_token.astype(visible.dtype), (batch, length - kept, dim))  # [B, L - K, D]
   shuffled = jnp.concatenate([visible, fill], axis=1)  # [B, L, D]
   return jnp.take_along_axis(shuffled, ids_restore[:, :, None], axis=1)  # [B, L, D]
+
+
+def per_sample_noise(rng: jax.Array, sample_ids: jax.Array, length: int) -> jax.Array:
+  """[B, L] masking noise where row b depends only on (rng, sample_ids[b])."""
+  return jax.vmap(lambda i: jax.random.uniform(jax.random.fold_in(rng, i), (length,)))(sample_ids)
 
 
 def no_masking(tokens: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:

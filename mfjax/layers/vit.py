@@ -36,16 +36,24 @@ class MaskedViT(nn.Module):
   dtype: Dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, tokens_BxLxD: jax.Array, mask_ratio: float = 0.0, rng: Optional[jax.Array] = None) -> tuple[jax.Array, dict]:
+  def __call__(
+      self,
+      tokens_BxLxD: jax.Array,
+      mask_ratio: float = 0.0,
+      rng: Optional[jax.Array] = None,
+      noise_BxL: Optional[jax.Array] = None,
+  ) -> tuple[jax.Array, dict]:
     """Returns (restored [B, L, D], aux).
 
     aux: 'visible' [B, K, D] encoded visible tokens (shuffled order), 'mask'
     [B, L] (1 = removed), 'ids_restore' [B, L].
-    `rng` defaults to the module's 'masking' rng stream.
+    `rng` defaults to the module's 'masking' rng stream; `noise_BxL`, when
+    given, is ranked instead of drawing noise (see `random_masking`).
     """
     if mask_ratio > 0.0:
-      rng = self.make_rng("masking") if rng is None else rng
-      visible, mask, ids_restore = random_masking(rng, tokens_BxLxD, mask_ratio)  # [B, K, D]
+      if noise_BxL is None:
+        rng = self.make_rng("masking") if rng is None else rng
+      visible, mask, ids_restore = random_masking(rng, tokens_BxLxD, mask_ratio, noise_BxL)  # [B, K, D]
     else:
       visible, mask, ids_restore = no_masking(tokens_BxLxD)
     encoded_BxKxD = TransformerEncoder(self.num_layers, self.num_heads, self.mlp_ratio, dtype=self.dtype, name="encoder")(visible)

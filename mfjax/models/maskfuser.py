@@ -15,7 +15,8 @@ variant: its LiDAR branch reads a fixed coordinate grid (Latent TransFuser).
 
 `MaskFuser(config)(inputs, mask_ratio=0.0, reconstruct=False)` returns
 `(Predictions, aux)`. mask_ratio = 0 is the driving mode; mask_ratio > 0 needs
-the 'masking' rng (`apply(..., rngs={'masking': key})`). `reconstruct=True`
+the 'masking' rng (`apply(..., rngs={'masking': key})`) or explicit
+`mask_noise` [B, N] (per-sample noise, as the data-parallel train step passes). `reconstruct=True`
 runs the MAE decoder (pretraining): the perception heads then read the
 decoder's restored tokens, and the reconstruction fields are filled.
 """
@@ -161,7 +162,13 @@ class MaskFuser(nn.Module):
     return dict(depth=depth, semantics=semantics, bev=bev, **detection)
 
   @nn.compact
-  def __call__(self, inputs: SensorInput, mask_ratio: float = 0.0, reconstruct: bool = False) -> tuple[Predictions, dict]:
+  def __call__(
+      self,
+      inputs: SensorInput,
+      mask_ratio: float = 0.0,
+      reconstruct: bool = False,
+      mask_noise: Optional[jax.Array] = None,
+  ) -> tuple[Predictions, dict]:
     cfg, m = self.config, self.config.model
     dtype = jnp.dtype(m.dtype)
     check_inputs(inputs, cfg)
@@ -210,11 +217,12 @@ class MaskFuser(nn.Module):
 
     vit = lambda name: MaskedViT(m.vit_layers, m.vit_heads, m.mlp_ratio, dtype=dtype, name=name)
     if m.late_fusion == "vit_shared":
-      encoded, vit_aux = vit("encoder")(aux["tokens"], mask_ratio)  # [B, N, D]
+      encoded, vit_aux = vit("encoder")(aux["tokens"], mask_ratio, noise_BxL=mask_noise)  # [B, N, D]
       mask, ids_restore, visible = vit_aux["mask"], vit_aux["ids_restore"], vit_aux["visible"]
     else:  # vit_separate: one ViT per modality, each masked at the same ratio.
-      encoded_image, image_aux = vit("image_encoder")(image_tokens, mask_ratio)
-      encoded_bev, bev_aux = vit("bev_encoder")(bev_tokens, mask_ratio)
+      noise = (None, None) if mask_noise is None else (mask_noise[:, :n_image], mask_noise[:, n_image:])
+      encoded_image, image_aux = vit("image_encoder")(image_tokens, mask_ratio, noise_BxL=noise[0])
+      encoded_bev, bev_aux = vit("bev_encoder")(bev_tokens, mask_ratio, noise_BxL=noise[1])
       encoded = jnp.concatenate([encoded_image, encoded_bev], axis=1)  # [B, N, D]
       mask = jnp.concatenate([image_aux["mask"], bev_aux["mask"]], axis=1)  # [B, N]
       ids_restore = jnp.concatenate([image_aux["ids_restore"], bev_aux["ids_restore"] + n_image], axis=1)

@@ -1,0 +1,38 @@
+"""The train state pytree: params, optimizer state, step and rng."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.struct
+import jax
+import optax
+
+from mfjax.models import MaskFuser
+from mfjax.types import SensorInput
+
+
+@flax.struct.dataclass
+class TrainState:
+  """Everything a training run carries from step to step (replicated over the data axis)."""
+
+  params: Any  # Flax params of MaskFuser (with the MAE decoder)
+  opt_state: Any  # optax state
+  step: jax.Array  # [] int32, gradient steps taken
+  rng: jax.Array  # [2] uint32 raw key; per-step keys are fold_in(rng, step)
+
+
+def create_train_state(model: MaskFuser, optimizer: optax.GradientTransformation, inputs: SensorInput, seed: int) -> TrainState:
+  """Initialises params (including the MAE decoder and reconstruction heads) and the optimizer.
+
+  The parameter tree is the same for pretraining and imitation, so an
+  imitation run can start from a pretraining checkpoint unchanged.
+  """
+  init_key, mask_key, run_key = jax.random.split(jax.random.key(seed), 3)
+  params = model.init({"params": init_key, "masking": mask_key}, inputs, 0.5, True)
+  return TrainState(
+      params=params,
+      opt_state=optimizer.init(params),
+      step=jax.numpy.zeros((), jax.numpy.int32),
+      rng=jax.random.key_data(run_key),
+  )

@@ -1,0 +1,72 @@
+"""The pure update step of both training stages, written for a named data axis.
+
+`update(state, inputs, labels, sample_ids) -> (state, metrics)`:
+
+    rng        = fold_in(state.rng, state.step)
+    mask noise = per-sample, from (rng, sample id)    # masks do not depend on sharding
+    grads      = d objective / d params                # this device's shard
+    grads, metrics = pmean(., axis_name)               # when axis_name is set
+    params     = AdamW(params, grads)
+
+With `axis_name=None` it is a plain single-device step; with a name it runs
+under `jax.shard_map` (mesh axis) or `jax.pmap` (axis_name) unchanged, and the
+loss normalisers are averaged over the axis (mfjax.losses) so that 1 and D
+devices compute the same update for the same global batch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Literal, Optional
+
+import jax
+import optax
+
+from mfjax.layers.masking import per_sample_noise
+from mfjax.models import MaskFuser, num_tokens
+from mfjax.objective import objective
+from mfjax.train.state import TrainState
+from mfjax.types import Labels, SensorInput
+
+Stage = Literal["pretrain", "imitation"]
+
+
+def stage_masking(model: MaskFuser, stage: Stage) -> tuple[float, bool]:
+  """(mask_ratio, reconstruct) of a stage: MAE pretraining or imitation (optionally masked inputs)."""
+  train = model.config.train
+  if stage == "pretrain":
+    if model.config.model.late_fusion == "cnn":
+      raise ValueError("pretraining masks tokens and needs a ViT late fusion; model.late_fusion is 'cnn'")
+    return train.pretrain_mask_ratio, True
+  if stage == "imitation":
+    return train.augment_mask_ratio, False
+  raise ValueError(f"stage must be 'pretrain' or 'imitation', got {stage!r}")
+
+
+def make_update_fn(
+    model: MaskFuser, optimizer: optax.GradientTransformation, stage: Stage, axis_name: Optional[str] = None
+) -> Callable[[TrainState, SensorInput, Optional[Labels], jax.Array], tuple[TrainState, dict]]:
+  """Returns the pure update of `stage` (see the module docstring).
+
+  `sample_ids` [B_local] int32 are the global indices of the shard's samples
+  in the global batch (0..B-1 on one device), used only to draw their masks.
+  """
+  mask_ratio, reconstruct = stage_masking(model, stage)
+  length = num_tokens(model.config)
+
+  def update(state: TrainState, inputs: SensorInput, labels: Optional[Labels], sample_ids: jax.Array):
+    rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
+    noise = per_sample_noise(rng, sample_ids, length) if mask_ratio > 0 else None
+
+    def loss_fn(params):
+      return objective(params, model, inputs, labels, None, mask_ratio, reconstruct, noise, axis_name)
+
+    (_, (terms, _, _)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    if axis_name is not None:
+      grads, terms = jax.lax.pmean((grads, terms), axis_name)
+    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+    metrics = dict(terms, grad_norm=optax.global_norm(grads))
+    new_state = state.replace(params=optax.apply_updates(state.params, updates), opt_state=opt_state, step=state.step + 1)
+    return new_state, metrics
+
+  return update
