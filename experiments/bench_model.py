@@ -38,8 +38,8 @@ def bench_preset(name: str, batch: int, repeats: int, peak: float) -> list[dict]
   }
   rows = []
   for case, fn in cases.items():
-    flops = benchmarking.compiled_flops(fn, params, inputs)
-    seconds = benchmarking.median(benchmarking.time_calls(fn, params, inputs, repeats=repeats))
+    compiled, flops = benchmarking.compile_with_flops(fn, params, inputs)
+    seconds = benchmarking.median(benchmarking.time_calls(compiled, params, inputs, repeats=repeats))
     rows.append(dict(preset=name, case=case, batch=batch, params_m=count / 1e6, ms=1e3 * seconds, gflop=flops / 1e9,
                      gflops_per_s=flops / seconds / 1e9, peak_fraction=flops / seconds / peak))
   return rows

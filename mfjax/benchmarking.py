@@ -37,12 +37,21 @@ def median(values: list[float]) -> float:
   return statistics.median(values)
 
 
-def compiled_flops(jitted: Any, *args: Any) -> float:
-  """FLOPs XLA counts for one call of a jitted function (0 if the backend does not say)."""
-  analysis = jitted.lower(*args).compile().cost_analysis()
+def compile_with_flops(jitted: Any, *args: Any) -> tuple[Any, float]:
+  """Compiles a jitted function for `args` once; returns (the compiled callable, the FLOPs XLA counts).
+
+  Time the returned callable: calling `jitted` itself would compile again.
+  """
+  compiled = jitted.lower(*args).compile()
+  analysis = compiled.cost_analysis()
   if isinstance(analysis, list):  # older jax returned one dict per device
     analysis = analysis[0] if analysis else {}
-  return float((analysis or {}).get("flops", 0.0))
+  return compiled, float((analysis or {}).get("flops", 0.0))
+
+
+def compiled_flops(jitted: Any, *args: Any) -> float:
+  """FLOPs XLA counts for one call of a jitted function (0 if the backend does not say)."""
+  return compile_with_flops(jitted, *args)[1]
 
 
 def matmul_peak_flops(size: int = 2048, repeats: int = 7, dtype=jnp.float32) -> float:

@@ -1,0 +1,53 @@
+"""Env throughput: steps per second of `DrivingEnv` under jit + vmap + lax.scan (no sensors).
+
+For each batch size B a rollout of `steps` steps (random actions, so every
+code path runs) is compiled once, run once to warm up, then timed `repeats`
+times; the median wall time gives B * steps / t env steps/s. All batch sizes
+are measured in the same process, one after the other.
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mfjax.sim.env import DrivingEnv
+
+
+def benchmark_env(preset: str = "paper", batch_sizes=(1, 16, 64, 256), steps: int = 100, repeats: int = 3,
+                  compute_expert: bool = True, verbose: bool = True) -> dict[int, float]:
+  """Returns {batch size: median env steps/s}."""
+  env = DrivingEnv(preset, split="train", compute_expert=compute_expert)
+  results = {}
+  for batch in batch_sizes:
+
+    @jax.jit
+    def rollout(rng, batch=batch):
+      state = jax.vmap(env.reset)(jax.random.split(rng, batch))
+
+      def body(state, t):
+        u = jax.random.uniform(jax.random.fold_in(rng, t), (batch, 3))
+        action = jnp.stack([2.0 * u[:, 0] - 1.0, u[:, 1], (u[:, 2] < 0.1).astype(jnp.float32)], -1)
+        return jax.vmap(env.step)(state, action), None
+
+      state, _ = jax.lax.scan(body, state, jnp.arange(steps))
+      # Reduce every leaf of the final state, so that no part of the step is dead code.
+      return sum(jnp.sum(x.astype(jnp.float32)) for x in jax.tree.leaves(state) if x.dtype != jnp.uint32)
+
+    start = time.perf_counter()
+    jax.block_until_ready(rollout(jax.random.PRNGKey(0)))
+    compile_s = time.perf_counter() - start
+    times = []
+    for r in range(repeats):
+      start = time.perf_counter()
+      jax.block_until_ready(rollout(jax.random.PRNGKey(r + 1)))
+      times.append(time.perf_counter() - start)
+    # The timed runs include one reset per rollout; it is amortised over `steps` steps.
+    results[batch] = batch * steps / float(np.median(times))
+    if verbose:
+      print(f"batch {batch:4d}: {results[batch]:10.0f} env steps/s  (median of {repeats} x {steps} steps, "
+            f"compile + first run {compile_s:.1f} s)", flush=True)
+  return results

@@ -1,0 +1,161 @@
+"""Top-down matplotlib rendering of a world state, and GIFs of rollouts (host-side, numpy).
+
+`render_state(towns, world, config)` draws the ground map (other / road /
+sidewalk / lane marking), buildings and walls, the stop lines coloured by
+their light, the route and its target point, NPC vehicles (blue),
+pedestrians (orange) and the ego (red), optionally with the expert's
+waypoints. `view_m` crops a square around the ego. `save_gif` writes a list
+of states (one env, unbatched, numpy or jax leaves) to a GIF with imageio.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.collections import PolyCollection  # noqa: E402
+
+from mfjax.sim import lights as lights_lib  # noqa: E402
+from mfjax.sim.config import WorldConfig  # noqa: E402
+from mfjax.sim.town import Town  # noqa: E402
+from mfjax.sim.world import WorldState  # noqa: E402
+
+GROUND_COLOURS = matplotlib.colors.ListedColormap(["#41603f", "#4a4a4a", "#a9a9a9", "#f2f2f2"])
+LIGHT_COLOURS = {lights_lib.GREEN: "#2ecc40", lights_lib.YELLOW: "#ffdc00", lights_lib.RED: "#ff4136"}
+
+
+_light_states = jax.jit(lights_lib.light_state, static_argnums=(3,))  # one compile instead of many eager ops
+
+
+def _corners(center, yaw, half) -> np.ndarray:
+  """[J, 4, 2] corners of boxes (center [J, 2], yaw [J], half [J, 2])."""
+  signs = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], np.float64)
+  local = signs[None] * half[:, None, :]
+  c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+  return center[:, None] + np.stack([c * local[..., 0] - s * local[..., 1], s * local[..., 0] + c * local[..., 1]], -1)
+
+
+def render_state(towns: Town, world: WorldState, config: WorldConfig, ax=None, view_m: float | None = 60.0,
+                 waypoints: np.ndarray | None = None, title: str | None = None):
+  """Draws one env's state on `ax` (a new 6 x 6 inch figure when None); returns the figure."""
+  world = jax.tree.map(np.asarray, world)
+  k, r = int(world.town), int(world.route)
+  if ax is None:
+    fig, ax = plt.subplots(figsize=(6, 6))
+  fig = ax.figure
+  raster = np.asarray(towns.raster[k])
+  origin = np.asarray(towns.origin[k])
+  res = config.raster_resolution_m
+  ego_pos = world.ego.position
+  if view_m is not None:
+    lo = np.floor((ego_pos - view_m - origin) / res).astype(int).clip(0)
+    hi = np.ceil((ego_pos + view_m - origin) / res).astype(int)
+    hi = np.minimum(hi, [raster.shape[1], raster.shape[0]])
+    crop = raster[lo[1]:hi[1], lo[0]:hi[0]]
+    extent = [origin[0] + lo[0] * res, origin[0] + hi[0] * res, origin[1] + lo[1] * res, origin[1] + hi[1] * res]
+  else:
+    crop = raster
+    extent = [origin[0], origin[0] + raster.shape[1] * res, origin[1], origin[1] + raster.shape[0] * res]
+  ax.imshow(crop, origin="lower", extent=extent, cmap=GROUND_COLOURS, vmin=0, vmax=3, interpolation="nearest")
+  statics = jax.tree.map(lambda x: np.asarray(x[k]), towns.statics)
+  valid = statics.valid
+  ax.add_collection(PolyCollection(_corners(statics.center[valid], statics.yaw[valid], statics.half_extent[valid]),
+                                   facecolors=np.where(statics.kind[valid, None] == 0, [[0.55, 0.27, 0.2, 1]], [[0.1, 0.1, 0.1, 1]])))
+  # Stop lines, coloured by light state.
+  lights = jax.tree.map(lambda x: np.asarray(x[k]), towns.lights)
+  states = np.asarray(_light_states(towns, k, world.time + world.clock_offset, config))
+  for g in np.flatnonzero(lights.valid):
+    d = np.array([-np.sin(lights.direction[g]), np.cos(lights.direction[g])]) * lights.half_width[g]
+    p = lights.position[g]
+    ax.plot([p[0] - d[0], p[0] + d[0]], [p[1] - d[1], p[1] + d[1]], color=LIGHT_COLOURS[int(states[g])], lw=2.5)
+  n = int(towns.routes.num_points[k, r])
+  route = np.asarray(towns.routes.points[k, r, :n])
+  ax.plot(route[:, 0], route[:, 1], color="#00bcd4", lw=1.0, alpha=0.8)
+  ax.plot(*world.progress.target_point, "o", color="#e040fb", ms=5)
+  veh = world.vehicles
+  ax.add_collection(PolyCollection(_corners(veh.position[veh.valid], veh.yaw[veh.valid], 0.5 * np.stack([veh.length, veh.width], -1)[veh.valid]),
+                                   facecolors="#1f6fd1", edgecolors="k", linewidths=0.5))
+  peds = world.pedestrians
+  half = np.full((int(peds.valid.sum()), 2), 0.5 * config.traffic.pedestrian_size_m)
+  ax.add_collection(PolyCollection(_corners(peds.position[peds.valid], peds.yaw[peds.valid], half), facecolors="#ff851b"))
+  ego_center = ego_pos + config.ego.rear_axle_to_center_m * np.array([np.cos(world.ego.yaw), np.sin(world.ego.yaw)])
+  ego_half = np.array([[0.5 * config.ego.length_m, 0.5 * config.ego.width_m]])
+  ax.add_collection(PolyCollection(_corners(ego_center[None], np.array([world.ego.yaw]), ego_half), facecolors="#e8112d",
+                                   edgecolors="w", linewidths=0.8))
+  if waypoints is not None:
+    c, s = np.cos(world.ego.yaw), np.sin(world.ego.yaw)
+    wp = ego_pos + np.asarray(waypoints) @ np.array([[c, s], [-s, c]])
+    ax.plot(wp[:, 0], wp[:, 1], "w.", ms=6)
+  if view_m is not None:
+    ax.set_xlim(ego_pos[0] - view_m, ego_pos[0] + view_m)
+    ax.set_ylim(ego_pos[1] - view_m, ego_pos[1] + view_m)
+  ax.set_aspect("equal")
+  ax.set_xticks([])
+  ax.set_yticks([])
+  ax.set_title(title or f"town {k} route {r}  t={float(world.time):.1f}s  v={float(world.ego.speed):.1f}m/s  "
+               f"RC={float(world.progress.completion):.1f}%", fontsize=8)
+  return fig
+
+
+def figure_to_array(fig) -> np.ndarray:
+  """[H, W, 3] uint8 RGB pixels of a drawn figure."""
+  fig.canvas.draw()
+  return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+
+
+def save_gif(path: str, towns: Town, worlds: Sequence[WorldState], config: WorldConfig, waypoints=None,
+             view_m: float = 50.0, fps: int = 10) -> None:
+  """Renders each state of `worlds` (one env) and writes a GIF to `path`."""
+  import imageio.v2 as imageio
+
+  frames = []
+  for i, world in enumerate(worlds):
+    fig, ax = plt.subplots(figsize=(5, 5), dpi=80)
+    render_state(towns, world, config, ax=ax, view_m=view_m, waypoints=None if waypoints is None else waypoints[i])
+    frames.append(figure_to_array(fig))
+    plt.close(fig)
+  imageio.mimsave(path, frames, duration=1.0 / fps, loop=0)
+
+
+def unstack(tree, stride: int = 1) -> list:
+  """A pytree with a leading time axis -> the list of its slices every `stride` steps."""
+  length = jax.tree.leaves(tree)[0].shape[0]
+  return [jax.tree.map(lambda x: np.asarray(x[i]), tree) for i in range(0, length, stride)]
+
+
+def expert_rollout_gif(path: str, preset: str = "cpu", steps: int = 600, stride: int = 5, seed: int = 0,
+                       split: str = "eval") -> None:
+  """Drives the expert for `steps` steps in one env (one jitted lax.scan) and writes every `stride`-th frame."""
+  from mfjax.sim.env import DrivingEnv  # imported here: env imports this package's modules
+
+  env = DrivingEnv(preset, split=split)
+
+  def body(state, _):
+    state = env.step(state, state.info["expert_action"])
+    return state, (state.pipeline_state, state.info["expert_waypoints"])
+
+  @jax.jit
+  def run(rng):
+    state = env.reset(rng)
+    return jax.lax.scan(body, state, None, length=steps)[1]
+
+  worlds, waypoints = run(jax.random.PRNGKey(seed))
+  save_gif(path, env.towns, unstack(worlds, stride), env.config, waypoints=np.asarray(waypoints)[::stride])
+
+
+if __name__ == "__main__":
+  import argparse
+
+  parser = argparse.ArgumentParser(description="Writes a GIF of the expert driving one env.")
+  parser.add_argument("--out", default="rollout.gif")
+  parser.add_argument("--preset", default="cpu")
+  parser.add_argument("--steps", type=int, default=600)
+  parser.add_argument("--stride", type=int, default=5)
+  parser.add_argument("--seed", type=int, default=0)
+  args = parser.parse_args()
+  expert_rollout_gif(args.out, args.preset, args.steps, args.stride, args.seed)

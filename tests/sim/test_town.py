@@ -1,0 +1,82 @@
+"""Procedural towns: a connected lane graph, stackable fixed-size arrays, long routes, a ground map."""
+
+import numpy as np
+import pytest
+
+from mfjax.sim import get_world_config, take_town
+from mfjax.sim.town import GROUND_MARKING, GROUND_ROAD, GROUND_SIDEWALK, LANEFOLLOW, LEFT, RIGHT, STRAIGHT
+from mfjax.sim.town_gen import build_town
+
+
+def test_towns_stack_with_a_leading_town_axis(env):
+  towns = env.towns
+  assert towns.num_towns == env.config.num_towns
+  assert towns.lanes.points.shape[0] == towns.raster.shape[0] == towns.routes.points.shape[0]
+  assert towns.routes.points.shape[2] == env.config.route_max_points
+  towns.validate()
+
+
+def test_lanes_connect_end_to_start_and_stay_on_the_map(env):
+  for k in range(env.towns.num_towns):
+    town = take_town(env.towns, k)
+    lanes = town.lanes
+    for lane in np.flatnonzero(lanes.valid):
+      for nxt in lanes.successors[lane][: lanes.num_successors[lane]]:
+        np.testing.assert_allclose(lanes.points[lane, -1], lanes.points[nxt, 0], atol=1e-3)
+    pts = lanes.points[lanes.valid]
+    assert np.all((pts >= town.bounds[:2]) & (pts <= town.bounds[2:]))
+    # Every manoeuvre type exists, and junction connectors carry them.
+    turns = set(lanes.turn[lanes.valid & lanes.is_junction].tolist())
+    assert {LEFT, RIGHT, STRAIGHT} <= turns
+    assert set(lanes.turn[lanes.valid & ~lanes.is_junction].tolist()) == {LANEFOLLOW}
+
+
+def test_routes_follow_the_lane_graph_and_are_dense(env):
+  config = env.config
+  for k in range(env.towns.num_towns):
+    routes = take_town(env.towns, k).routes
+    lanes = take_town(env.towns, k).lanes
+    lengths = routes.length[routes.valid]
+    assert np.all(np.diff(lengths) <= 1e-3)  # longest first
+    for r in np.flatnonzero(routes.valid):
+      seq = routes.lanes[r, : routes.num_lanes[r]]
+      for a, b in zip(seq[:-1], seq[1:]):
+        assert b in lanes.successors[a][: lanes.num_successors[a]]
+      n = routes.num_points[r]
+      steps = np.linalg.norm(np.diff(routes.points[r, :n], axis=0), axis=1)
+      assert np.all(steps[:-1] <= config.route_spacing_m + 1e-3) and np.all(steps > 0.2)
+      assert steps[-1] <= 1.25 * config.route_spacing_m + 1e-3
+      np.testing.assert_allclose(steps.sum(), routes.length[r], rtol=0.02)
+      assert routes.num_sparse[r] >= 2
+
+
+def test_ground_map_has_every_class_and_roads_under_lanes(env):
+  town = take_town(env.towns, 0)
+  counts = np.bincount(town.raster.ravel(), minlength=4)
+  assert np.all(counts > 0)
+  # Lane centrelines lie on road or marking cells.
+  res = env.config.raster_resolution_m
+  pts = town.lanes.points[town.lanes.valid].reshape(-1, 2)
+  cells = np.floor((pts - town.origin) / res).astype(int)
+  classes = town.raster[cells[:, 1], cells[:, 0]]
+  assert np.mean(np.isin(classes, [GROUND_ROAD, GROUND_MARKING])) > 0.99
+  # Sidewalk centrelines lie on sidewalk cells.
+  side = town.sidewalks.points[town.sidewalks.valid].reshape(-1, 2)
+  cells = np.floor((side - town.origin) / res).astype(int)
+  assert np.mean(town.raster[cells[:, 1], cells[:, 0]] == GROUND_SIDEWALK) > 0.95
+
+
+def test_generation_is_deterministic_in_the_seed():
+  config = get_world_config("tiny")
+  a, b = build_town(config, 0), build_town(config, 0)
+  np.testing.assert_array_equal(a.lanes.points, b.lanes.points)
+  c = build_town(config, 1)
+  assert a.lanes.points.shape != c.lanes.points.shape or not np.allclose(a.lanes.points, c.lanes.points)
+
+
+@pytest.mark.slow
+def test_paper_eval_towns_have_long_routes():
+  config = get_world_config("paper")
+  for k in range(config.num_train_towns, config.num_towns):
+    routes = build_town(config, k).routes
+    assert routes.length[:6].min() >= 1000.0  # LongSet6-style: the longest routes, >= 1 km
