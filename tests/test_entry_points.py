@@ -27,7 +27,18 @@ def test_model_demo_rejects_a_bad_override(tmp_path, capsys):
   assert not os.listdir(tmp_path)  # nothing written before the config is known to be good
 
 
-@pytest.mark.parametrize("module", ["experiments.model_demo", "experiments.bench_model"])
+@pytest.mark.parametrize(
+    "module",
+    [
+        "experiments.model_demo",
+        "experiments.bench_model",
+        "experiments.bench_env",
+        "experiments.bench_sensors",
+        "experiments.render_sensors",
+        "mfjax.sim.evaluate",
+        "mfjax.sim.render",
+    ],
+)
 def test_help(module):
   result = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=120)
   assert result.returncode == 0 and "usage" in result.stdout
