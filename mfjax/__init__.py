@@ -1,11 +1,17 @@
-"""mfjax: MaskFuser in JAX/Flax.
+"""mfjax: MaskFuser in JAX/Flax, with a pure-JAX driving world and sensors.
 
 Subpackages:
   configs   frozen config dataclasses and the paper / cpu / tiny presets
   geometry  camera rig and BEV grid geometry (frames, azimuths, ranges)
   layers    reusable Flax layers: attention, masking, polar gathers, MBT, ViT
   models    the MaskFuser network, its CNN trunks and heads
-  losses    every training loss term
+  losses    every training loss term (objective: model + losses in one function)
+  sim       the driving world as a brax env: towns, traffic, infractions, expert
+  sensors   camera, LiDAR and perception labels rendered from the world
+  train     train state, optimizer, data-parallel update, rollouts, checkpoints
+  control   TransFuser's PID controller
+  eval      leaderboard driving-score formulas
+  viz       pictures of the model's geometry and masking
 """
 
 __version__ = "0.1.0"
