@@ -230,7 +230,7 @@ class TrainConfig:
   batch_size: int = 128  # global batch, split over the data axis
   steps: int = 100_000  # gradient steps of the run (the lr decay is placed relative to it)
   pretrain_mask_ratio: float = 0.75  # MAE pretraining
-  augment_mask_ratio: float = 0.0  # imitation: masked-input augmentation (0 = off)
+  augment_mask_ratio: float = 0.0  # imitation: ratio of camera/BEV input patches blanked (0 = off)
   log_every: int = 50  # steps between metric lines
   checkpoint_every: int = 1000  # steps between checkpoints
   keep_checkpoints: int = 3  # the last k are kept

@@ -24,6 +24,8 @@ import optax
 
 from mfjax.layers.masking import per_sample_noise
 from mfjax.models import MaskFuser, num_tokens
+from mfjax.models.maskfuser import TRUNK_STRIDE
+from mfjax.sensors.damage import mask_patches
 from mfjax.objective import objective
 from mfjax.train.state import TrainState
 from mfjax.types import Labels, SensorInput
@@ -32,15 +34,30 @@ Stage = Literal["pretrain", "imitation"]
 
 
 def stage_masking(model: MaskFuser, stage: Stage) -> tuple[float, bool]:
-  """(mask_ratio, reconstruct) of a stage: MAE pretraining or imitation (optionally masked inputs)."""
+  """(token mask_ratio, reconstruct) of a stage: MAE pretraining, or imitation (no token masking)."""
   train = model.config.train
   if stage == "pretrain":
     if model.config.model.late_fusion == "cnn":
       raise ValueError("pretraining masks tokens and needs a ViT late fusion; model.late_fusion is 'cnn'")
     return train.pretrain_mask_ratio, True
   if stage == "imitation":
-    return train.augment_mask_ratio, False
+    return 0.0, False
   raise ValueError(f"stage must be 'pretrain' or 'imitation', got {stage!r}")
+
+
+def augment_inputs(inputs: SensorInput, rng: jax.Array, sample_ids: jax.Array, ratio: float, patch_px: int) -> SensorInput:
+  """Masked-input augmentation: blanks `ratio` of each frame's camera and BEV patches.
+
+  The same damage as the sensor-damage evaluation (`mfjax.sensors.damage`), on
+  raw inputs, so that it also serves the CNN (TransFuser) baseline, as the
+  paper's fine-tuned baselines. Each sample's patches depend only on (rng, its
+  global sample id).
+  """
+  keys = jax.vmap(lambda i: jax.random.fold_in(rng, i))(sample_ids)
+  image, lidar_bev, _, _ = jax.vmap(lambda k, im, bev: mask_patches(k, im, bev, ratio, patch_px))(
+      keys, inputs.image, inputs.lidar_bev
+  )
+  return inputs.replace(image=image, lidar_bev=lidar_bev)
 
 
 def make_update_fn(
@@ -53,10 +70,14 @@ def make_update_fn(
   """
   mask_ratio, reconstruct = stage_masking(model, stage)
   length = num_tokens(model.config)
+  augment = model.config.train.augment_mask_ratio if stage == "imitation" else 0.0
+  patch_px = TRUNK_STRIDE * model.config.model.patch_size
 
   def update(state: TrainState, inputs: SensorInput, labels: Optional[Labels], sample_ids: jax.Array):
     rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
     noise = per_sample_noise(rng, sample_ids, length) if mask_ratio > 0 else None
+    if augment > 0:
+      inputs = augment_inputs(inputs, jax.random.fold_in(rng, 1), sample_ids, augment, patch_px)
 
     def loss_fn(params):
       return objective(params, model, inputs, labels, None, mask_ratio, reconstruct, noise, axis_name)

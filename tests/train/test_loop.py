@@ -42,10 +42,12 @@ def test_killed_and_resumed_run_ends_where_an_uninterrupted_one_does(config, tmp
   assert int(imitation.step) == 1
 
 
-def test_the_update_compiles_once(config):
+def test_the_update_compiles_once():
+  """Imitation with masked-input augmentation: three steps, one compilation."""
   from mfjax.models import MaskFuser
   from mfjax.train import create_train_state
 
+  config = get_config("tiny", overrides=["train.augment_mask_ratio=0.25"])
   model = MaskFuser(config)
   optimizer = make_optimizer(config.optimizer, config.train.steps)
   batches = synthetic_batch_fn(config)
