@@ -67,7 +67,7 @@ def build_routes(config: WorldConfig, lanes: LaneGraph, lane_edge: np.ndarray, l
   num_r, spacing, w = config.route_max_points, config.route_spacing_m, config.lane_width_m
   rows = []
   for sequence in trails:
-    pts, lane_of, cum_start = [], [], [0.0]
+    pts, lane_of = [], []
     for position, lane in enumerate(sequence):
       p = lanes.points[lane] if position == 0 else lanes.points[lane][1:]
       pts.append(p)

@@ -85,7 +85,6 @@ def test_repeat_collisions_with_one_actor_count_once_per_window():
 def test_driving_into_a_parked_car_counts_one_collision(env, jit_reset_to, run_constant):
   state = jit_reset_to(jax.random.PRNGKey(3), jnp.int32(0), jnp.int32(0))
   world = state.pipeline_state
-  ahead = world.ego.box_center(env.config) + 8.0 * jnp.stack([jnp.cos(world.ego.yaw), jnp.sin(world.ego.yaw)])
   valid = jnp.zeros_like(world.vehicles.valid).at[0].set(True)
   # Car 0 sits on the ego's first lane, 8 m ahead of its box, at rest; the ego (full throttle) drives through it
   # (no contact physics), overlapping it for well under 5 s: one registered collision.
