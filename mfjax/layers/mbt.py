@@ -40,18 +40,10 @@ from mfjax.configs import CameraConfig, LidarConfig
 from mfjax.geometry import camera as camera_geometry
 from mfjax.layers import polar as polar_ops
 from mfjax.layers.attention import TransformerBlock, TransformerEncoder
+from mfjax.layers.plain_fusion import average_pool_to
 from mfjax.layers.tokens import PositionSegmentEmbedding, sincos_1d
 
 Dtype = Any
-
-
-def pool_grid(x_BxSxSxD: jax.Array, grid: int) -> jax.Array:
-  """Average-pools a square map to grid x grid cells (S must be a multiple of grid)."""
-  b, s, _, d = x_BxSxSxD.shape
-  if s % grid:
-    raise ValueError(f"cannot pool a {s}x{s} map to {grid}x{grid}")
-  f = s // grid
-  return x_BxSxSxD.reshape(b, grid, f, grid, f, d).mean(axis=(2, 4))  # [B, g, g, D]
 
 
 def upsample_grid(x_BxGxGxD: jax.Array, size: int) -> jax.Array:
@@ -127,7 +119,7 @@ class MBTAttention(nn.Module):
 
     # 4. Self-attention over [camera BEV, LiDAR BEV] tokens (N* = 2 g^2).
     lidar_tokens = nn.Dense(d, dtype=self.dtype, name="bev_in")(bev_BxSxSxC)  # [B, S, S, D]
-    camera_g, lidar_g = (pool_grid(t, g) if g != s else t for t in (camera_bev, lidar_tokens))  # [B, g, g, D]
+    camera_g, lidar_g = (average_pool_to(t, (g, g)) if g != s else t for t in (camera_bev, lidar_tokens))  # [B, g, g, D]
     segments = PositionSegmentEmbedding(((g, g), (g, g)), name="fusion_embedding")(
         [camera_g.reshape(b, g * g, d), lidar_g.reshape(b, g * g, d)]
     )
