@@ -93,3 +93,24 @@ def test_unknown_names_are_rejected():
     get_config("huge")
   with pytest.raises(ConfigError, match="unknown variant"):
     get_config("tiny", "swin")
+
+
+@pytest.mark.parametrize("name", ["paper", "cpu", "tiny"])
+@pytest.mark.parametrize("variant", ["maskfuser", "transfuser", "image_only"])
+def test_config_round_trips_through_json(name, variant):
+  import dataclasses
+  import json
+
+  from mfjax.configs import config_from_dict
+
+  config = get_config(name, variant)
+  assert config_from_dict(json.loads(json.dumps(dataclasses.asdict(config)))) == config
+
+
+def test_config_from_dict_names_unknown_fields():
+  from mfjax.configs import ConfigError, config_from_dict
+
+  with pytest.raises(ConfigError, match="rollout.num_env"):
+    config_from_dict({"rollout": {"num_env": 3}})
+  with pytest.raises(ConfigError, match="rollout.num_envs must be > 0"):
+    config_from_dict({"rollout": {"num_envs": 0}})

@@ -8,7 +8,9 @@ from mfjax.configs.base import (
     LossConfig,
     ModelConfig,
     OptimizerConfig,
+    RolloutConfig,
     TrainConfig,
+    config_from_dict,
 )
 from mfjax.configs.overrides import apply_overrides
 from mfjax.configs.presets import PRESETS, VARIANTS, get_config
@@ -22,8 +24,10 @@ __all__ = [
     "ModelConfig",
     "OptimizerConfig",
     "PRESETS",
+    "RolloutConfig",
     "TrainConfig",
     "VARIANTS",
     "apply_overrides",
+    "config_from_dict",
     "get_config",
 ]

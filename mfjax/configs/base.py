@@ -247,6 +247,39 @@ class TrainConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class RolloutConfig:
+  """Training data generated in the loop (mfjax.train.rollout): N envs, K frames, a replay ring, M updates.
+
+  One iteration records K frames from each of the N envs (the behaviour policy
+  acts on each frame and holds its action for `action_repeat` 20 Hz sim
+  steps, so frames are 10 Hz as TransFuser's agent), writes them to the
+  replay ring and then takes M gradient steps on minibatches drawn from it.
+  `num_envs` and `replay_capacity` are global and split over the data axis.
+  """
+
+  world: str = "paper"  # mfjax.sim world preset ('paper', 'cpu', 'tiny'); training towns only
+  num_envs: int = 32
+  frames_per_iteration: int = 2  # K, per env
+  action_repeat: int = 2  # sim steps per recorded frame
+  updates_per_iteration: int = 1  # M
+  replay_capacity: int = 4096  # frames
+  warmup_frames: int = 1024  # frames recorded before the first update
+  dagger_beta: float = 0.0  # per episode: probability that the learner (model + PID) drives; the expert labels
+  action_noise: float = 0.0  # std of Gaussian noise added to the behaviour's steer and throttle
+
+  def validate(self) -> None:
+    for name in ("num_envs", "frames_per_iteration", "action_repeat", "updates_per_iteration", "replay_capacity"):
+      _check(getattr(self, name) > 0, f"rollout.{name} must be > 0, got {getattr(self, name)}")
+    _check(self.warmup_frames >= 0, f"rollout.warmup_frames must be >= 0, got {self.warmup_frames}")
+    _check(self.replay_capacity >= self.num_envs * self.frames_per_iteration,
+           f"rollout.replay_capacity={self.replay_capacity} must hold one iteration's "
+           f"num_envs * frames_per_iteration = {self.num_envs * self.frames_per_iteration} frames")
+    _check(0.0 <= self.dagger_beta <= 1.0, f"rollout.dagger_beta must be in [0, 1], got {self.dagger_beta}")
+    _check(math.isfinite(self.action_noise) and self.action_noise >= 0.0,
+           f"rollout.action_noise must be finite and >= 0, got {self.action_noise}")
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
   """Everything that defines a model and its losses."""
 
@@ -257,6 +290,7 @@ class Config:
   loss: LossConfig = LossConfig()
   optimizer: OptimizerConfig = OptimizerConfig()
   train: TrainConfig = TrainConfig()
+  rollout: RolloutConfig = RolloutConfig()
 
   def validate(self) -> "Config":
     """Checks every field and the shapes they imply; returns self."""
@@ -266,6 +300,7 @@ class Config:
     self.loss.validate()
     self.optimizer.validate()
     self.train.validate()
+    self.rollout.validate()
     m, cam, lid = self.model, self.camera, self.lidar
     token_px = 8 * m.patch_size  # trunk stride 8, then patch_size cells
     _check(
@@ -294,3 +329,37 @@ class Config:
           f"model.max_depth={m.max_depth} reaches beyond the BEV grid",
       )
     return self
+
+
+def config_from_dict(data: dict) -> Config:
+  """The inverse of `dataclasses.asdict` for `Config` (JSON lists become tuples); validated.
+
+  Raises ConfigError naming any unknown section or field (e.g. a run saved by
+  a newer mfjax).
+  """
+  if not isinstance(data, dict):
+    raise ConfigError(f"a config must be a dict, got {type(data).__name__}")
+
+  def build(cls, values: dict, where: str):
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(fields))
+    if unknown:
+      raise ConfigError(f"unknown config field(s) {', '.join(where + k for k in unknown)}")
+    kwargs = {}
+    for name, value in values.items():
+      default = getattr(cls(), name)
+      if dataclasses.is_dataclass(default):
+        kwargs[name] = build(type(default), value, f"{where}{name}.")
+      elif isinstance(default, tuple):
+        kwargs[name] = _to_tuple(value)
+      else:
+        kwargs[name] = value
+    return cls(**kwargs)
+
+  return build(Config, data, "").validate()
+
+
+def _to_tuple(value):
+  if isinstance(value, list):
+    return tuple(_to_tuple(v) for v in value)
+  return value

@@ -17,6 +17,7 @@ from mfjax.configs.base import (
     LossConfig,
     ModelConfig,
     OptimizerConfig,
+    RolloutConfig,
     TrainConfig,
 )
 from mfjax.configs.overrides import apply_overrides
@@ -57,7 +58,8 @@ CPU = Config(
         perception_stride=2,
         bev_label_size=32,
     ),
-    train=TrainConfig(batch_size=16, steps=2000, log_every=10, checkpoint_every=200),
+    train=TrainConfig(batch_size=16, steps=600, log_every=10, checkpoint_every=100),
+    rollout=RolloutConfig(world="cpu", num_envs=16, frames_per_iteration=2, replay_capacity=2048, warmup_frames=512),
 )
 
 # For tests: 32x128 image, 64x64 BEV at 2 px/m, 4 + 4 = 8 tokens of 32.
@@ -97,6 +99,7 @@ TINY = Config(
     loss=LossConfig(),
     optimizer=OptimizerConfig(learning_rate=1e-3),
     train=TrainConfig(batch_size=4, steps=4, log_every=1, checkpoint_every=2, keep_checkpoints=2),
+    rollout=RolloutConfig(world="tiny", num_envs=2, frames_per_iteration=1, replay_capacity=8, warmup_frames=4),
 )
 
 PRESETS: dict[str, Config] = {"paper": PAPER, "cpu": CPU, "tiny": TINY}

@@ -3,7 +3,13 @@
 A run directory holds:
 
     RUN/config.json          the full Config of the run (written once, checked on resume)
-    RUN/checkpoints/<step>/  orbax checkpoints of the TrainState (the last k)
+    RUN/checkpoints/<step>/  orbax checkpoints (the last k), each with the items
+        state/               the TrainState (params, optimizer, step, rng)
+        loop/                optional: what else an exact resume needs (the envs,
+                             the replay buffer and the rollout rng of in-loop training)
+
+`load_run(run_dir)` gives a run's config and params without building its
+optimizer or loop (for evaluation and `--init_from`).
 
 Starting a run in a directory that already holds checkpoints raises unless
 `resume=True`, so a new run never overwrites what an earlier one saved.
@@ -19,7 +25,7 @@ from typing import Any, Optional
 import jax
 import orbax.checkpoint as ocp
 
-from mfjax.configs import Config
+from mfjax.configs import Config, config_from_dict
 
 
 def config_to_dict(config: Config) -> dict:
@@ -62,17 +68,26 @@ class Checkpointer:
   def latest_step(self) -> Optional[int]:
     return self.manager.latest_step()
 
-  def save(self, step: int, state: Any, force: bool = False) -> bool:
-    """Starts an (async) save of `state` at `step`; returns whether one was started."""
-    return self.manager.save(step, args=ocp.args.StandardSave(state), force=force)
+  def save(self, step: int, state: Any, loop: Any = None, force: bool = False) -> bool:
+    """Starts an (async) save of `state` (and `loop`, if given) at `step`; returns whether one was started."""
+    items = {"state": ocp.args.StandardSave(state)}
+    if loop is not None:
+      items["loop"] = ocp.args.StandardSave(loop)
+    return self.manager.save(step, args=ocp.args.Composite(**items), force=force)
 
-  def restore(self, abstract_state: Any, step: Optional[int] = None) -> Any:
-    """Restores the state at `step` (default: the latest) into the structure of `abstract_state`."""
+  def restore(self, abstract_state: Any, step: Optional[int] = None, abstract_loop: Any = None) -> Any:
+    """Restores the state at `step` (default: the latest) into the structure of `abstract_state`.
+
+    With `abstract_loop`, returns (state, loop); the checkpoint must hold a loop item.
+    """
     step = self.latest_step() if step is None else step
     if step is None:
       raise FileNotFoundError(f"no checkpoint in {self.directory}")
-    target = jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract_state)
-    return self.manager.restore(step, args=ocp.args.StandardRestore(target))
+    items = {"state": ocp.args.StandardRestore(_abstract(abstract_state))}
+    if abstract_loop is not None:
+      items["loop"] = ocp.args.StandardRestore(_abstract(abstract_loop))
+    restored = self.manager.restore(step, args=ocp.args.Composite(**items))
+    return restored["state"] if abstract_loop is None else (restored["state"], restored["loop"])
 
   def wait(self) -> None:
     self.manager.wait_until_finished()
@@ -82,16 +97,52 @@ class Checkpointer:
     self.manager.close()
 
 
-def restore_params(run_dir: str, abstract_state: Any, step: Optional[int] = None) -> Any:
-  """Params of a saved run (for `--init_from`), restored into the structure of `abstract_state`."""
+def _abstract(tree: Any) -> Any:
+  return jax.tree.map(ocp.utils.to_shape_dtype_struct, tree)
+
+
+def _read_only_manager(run_dir: str) -> ocp.CheckpointManager:
   directory = os.path.join(os.path.abspath(run_dir), "checkpoints")
   if not os.path.isdir(directory):
     raise FileNotFoundError(f"{run_dir} holds no checkpoints/ directory (expected a training run directory)")
-  manager = ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(read_only=True))
+  return ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(read_only=True))
+
+
+def restore_params(run_dir: str, abstract_state: Any, step: Optional[int] = None) -> Any:
+  """Params of a saved run (for `--init_from`), restored into the structure of `abstract_state`."""
+  manager = _read_only_manager(run_dir)
   step = manager.latest_step() if step is None else step
   if step is None:
-    raise FileNotFoundError(f"no checkpoint in {directory}")
-  target = jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract_state)
-  state = manager.restore(step, args=ocp.args.StandardRestore(target))
+    raise FileNotFoundError(f"no checkpoint in {manager.directory}")
+  restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(_abstract(abstract_state))))
   manager.close()
-  return state.params
+  return restored["state"].params
+
+
+def load_config(run_dir: str) -> Config:
+  """The Config saved beside a run's checkpoints (RUN/config.json)."""
+  path = os.path.join(os.path.abspath(run_dir), "config.json")
+  if not os.path.exists(path):
+    raise FileNotFoundError(f"{path} not found: {run_dir} is not a training run directory")
+  with open(path) as f:
+    return config_from_dict(json.load(f))
+
+
+def load_run(run_dir: str, step: Optional[int] = None) -> tuple[Config, Any, int]:
+  """(config, params, step) of a saved run, e.g. to evaluate it; step None = the latest checkpoint."""
+  from mfjax.models import MaskFuser
+  from mfjax.synthetic import random_batch
+  from mfjax.train.optimizer import make_optimizer
+  from mfjax.train.state import create_train_state
+
+  config = load_config(run_dir)
+  model, optimizer = MaskFuser(config), make_optimizer(config.optimizer, config.train.steps)
+  abstract = jax.eval_shape(
+      lambda: create_train_state(model, optimizer, random_batch(jax.random.key(0), config, 1)[0], 0))
+  manager = _read_only_manager(run_dir)
+  step = manager.latest_step() if step is None else step
+  if step is None:
+    raise FileNotFoundError(f"no checkpoint in {manager.directory}")
+  restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(_abstract(abstract))))
+  manager.close()
+  return config, restored["state"].params, int(step)

@@ -26,10 +26,12 @@ def create_train_state(model: MaskFuser, optimizer: optax.GradientTransformation
   """Initialises params (including the MAE decoder and reconstruction heads) and the optimizer.
 
   The parameter tree is the same for pretraining and imitation, so an
-  imitation run can start from a pretraining checkpoint unchanged.
+  imitation run can start from a pretraining checkpoint unchanged. CNN late
+  fusion (the TransFuser baseline) has no tokens to mask and no decoder.
   """
   init_key, mask_key, run_key = jax.random.split(jax.random.key(seed), 3)
-  params = model.init({"params": init_key, "masking": mask_key}, inputs, 0.5, True)
+  masked = model.config.model.late_fusion != "cnn"
+  params = model.init({"params": init_key, "masking": mask_key}, inputs, 0.5 if masked else 0.0, masked)
   return TrainState(
       params=params,
       opt_state=optimizer.init(params),
