@@ -63,8 +63,14 @@ class SceneBudget:
 
 
 def ground_map(towns: Town, world_config: WorldConfig) -> GroundMap:
-  """The stacked towns' ground rasters (classes [T, H, X], origin [T, 2])."""
-  return make_ground_map(towns.raster, towns.origin, world_config.raster_resolution_m)
+  """The stacked towns' ground rasters (classes [T, H, X], origin [T, 2]).
+
+  The towns are static data, so inside `jit` this is evaluated at trace time
+  (`ensure_compile_time_eval`) instead of being staged out: XLA would
+  otherwise constant-fold the raster pooling for tens of seconds per compile.
+  """
+  with jax.ensure_compile_time_eval():
+    return make_ground_map(towns.raster, towns.origin, world_config.raster_resolution_m)
 
 
 def _to_ego(xy: jax.Array, position: jax.Array, yaw: jax.Array) -> jax.Array:

@@ -1,25 +1,32 @@
-"""The training loop: a thin Python loop around one compiled, data-parallel update.
+"""The training loop: a thin Python loop around one compiled, data-parallel function.
 
-`run_training(config, stage, run_dir, batch_fn)` trains `config.train.steps`
-steps of `stage` ('pretrain' or 'imitation'):
+`run_training(config, stage, run_dir)` trains `config.train.steps` gradient
+steps of `stage` ('pretrain' or 'imitation'). The data comes from one of:
 
-  * `batch_fn(step) -> (SensorInput, Labels | None)` gives the global batch of
-    a step; it must depend only on the step so that a resumed run sees the
-    same data as an uninterrupted one;
-  * the update is compiled once (shard_map over the 'data' mesh by default,
-    or pmap) and called with the batch split over the devices;
-  * metrics go to RUN/metrics.jsonl every `train.log_every` steps, with a tqdm
-    progress bar showing the loss and samples/s;
-  * checkpoints (orbax, async, last k) every `train.checkpoint_every` steps and
-    at the end; `resume=True` continues from the latest one, `init_from` starts
-    from another run's parameters (pretraining -> imitation).
+  * the driving world, in the loop (default, `batch_fn=None`): every call of
+    the compiled iteration records `rollout.frames_per_iteration` frames from
+    each of `rollout.num_envs` envs into the replay ring and takes
+    `rollout.updates_per_iteration` gradient steps (mfjax.train.driving);
+    the ring is first filled with `rollout.warmup_frames` frames;
+  * `batch_fn(step) -> (SensorInput, Labels | None)`, the global batch of a
+    step (offline shards, synthetic data); it must depend only on the step so
+    that a resumed run sees the same data as an uninterrupted one.
+
+Either way the update is `make_update_fn(..., axis_name='data')` under
+`shard_map` over the 'data' mesh (offline batches can also use `pmap`).
+Metrics go to RUN/metrics.jsonl every `train.log_every` steps, with a tqdm
+bar showing the loss and samples/s; checkpoints (orbax, async, last k) every
+`train.checkpoint_every` steps and at the end. `resume=True` continues from
+the latest one (in-loop runs also restore the envs, replay ring and rollout
+rng, so the resumed run ends where an uninterrupted one would);
+`init_from` starts from another run's parameters (pretraining -> imitation).
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import Literal, Optional
+from typing import Any, Literal, Optional
 
 import jax
 from tqdm.auto import tqdm
@@ -37,11 +44,88 @@ from mfjax.types import Labels, SensorInput
 BatchFn = Callable[[int], tuple[SensorInput, Optional[Labels]]]
 
 
+class _BatchSource:
+  """One update per call, on batch_fn(step)."""
+
+  steps_per_call = 1
+  frames_per_call = 0
+
+  def __init__(self, state, update, mesh, mode, batch_fn: BatchFn):
+    self.state, self.mesh, self.mode, self.batch_fn = state, mesh, mode, batch_fn
+    self.step_fn = parallel_update(update, mesh, mode)
+    if mode == "shard_map":
+      self.state = replicate(state, mesh)
+
+    self.step = int(state.step)
+
+  def restore(self, checkpointer: Checkpointer) -> None:
+    self.state = checkpointer.restore(self.state)
+    self.step = int(self.state.step)
+
+  def warmup(self) -> None:
+    pass
+
+  def advance(self) -> dict:
+    inputs, labels = self.batch_fn(self.step)
+    if self.mode == "shard_map":
+      inputs, labels = shard_batch(inputs, self.mesh), shard_batch(labels, self.mesh)
+    self.state, metrics = self.step_fn(self.state, inputs, labels)
+    self.step += 1
+    return metrics
+
+  def save(self, checkpointer: Checkpointer, step: int) -> None:
+    checkpointer.save(step, self.state, force=True)
+
+
+class _RolloutSource:
+  """M updates per call, on frames the call itself records in the driving world."""
+
+  def __init__(self, state, update, mesh, config: Config):
+    from mfjax.train.driving import DrivingWorld
+
+    rollout = config.rollout
+    self.world = DrivingWorld(config)
+    self.loop = self.world.init_loop(replicate(state, mesh), mesh, config.train.seed)
+    self.iteration = self.world.parallel_iteration(update, mesh, self.loop)
+    self.warm = self.world.parallel_warmup(mesh, self.loop)
+    self.steps_per_call = rollout.updates_per_iteration
+    self.frames_per_call = rollout.num_envs * rollout.frames_per_iteration
+    self.warmup_frames = min(rollout.warmup_frames, rollout.replay_capacity)
+
+  @property
+  def state(self) -> TrainState:
+    return self.loop.train
+
+  def _rest(self, loop) -> dict:
+    return {"env_state": loop.env_state, "buffer": loop.buffer, "policy_state": loop.policy_state, "rng": loop.rng}
+
+  def restore(self, checkpointer: Checkpointer) -> None:
+    train, rest = checkpointer.restore(self.loop.train, abstract_loop=self._rest(self.loop))
+    self.loop = self.loop.replace(train=train, **rest)
+
+  def warmup(self) -> None:
+    frames = 0
+    while frames < self.warmup_frames:
+      self.loop, size = self.warm(self.loop)
+      frames = int(size)
+
+  def advance(self) -> dict:
+    self.loop, metrics = self.iteration(self.loop)
+    return metrics
+
+  def save(self, checkpointer: Checkpointer, step: int) -> None:
+    checkpointer.save(step, self.loop.train, loop=self._rest(self.loop), force=True)
+
+
+def _crossed(before: int, after: int, every: int) -> bool:
+  return after // every > before // every
+
+
 def run_training(
     config: Config,
     stage: Stage,
     run_dir: str,
-    batch_fn: BatchFn,
+    batch_fn: Optional[BatchFn] = None,
     resume: bool = False,
     init_from: Optional[str] = None,
     num_devices: Optional[int] = None,
@@ -56,44 +140,61 @@ def run_training(
   """
   config.validate()
   train = config.train
+  mesh = data_mesh(num_devices)
+  check_divisible(train.batch_size, mesh.devices.size)
+  in_loop = batch_fn is None
+  if in_loop:
+    if mode != "shard_map":
+      raise ValueError("in-loop rollouts run under shard_map; mode='pmap' is for batch_fn (offline) data")
+    per_call = config.rollout.updates_per_iteration
+    for name, value in (("train.steps", train.steps), ("stop_at", stop_at)):
+      if value is not None and value % per_call:
+        raise ValueError(f"{name}={value} must be a multiple of rollout.updates_per_iteration={per_call}")
+    from mfjax.synthetic import random_batch
+
+    example = random_batch(jax.random.key(0), config, train.batch_size)[0]
+  else:
+    example, _ = batch_fn(0)
+    if example.batch_size != train.batch_size:
+      raise ValueError(f"batch_fn gives batches of {example.batch_size}, train.batch_size is {train.batch_size}")
   checkpointer = Checkpointer(run_dir, config, resume=resume)
   model = MaskFuser(config)
   optimizer = make_optimizer(config.optimizer, train.steps)
-  mesh = data_mesh(num_devices)
-  check_divisible(train.batch_size, mesh.devices.size)
-  inputs, labels = batch_fn(0)
-  if inputs.batch_size != train.batch_size:
-    raise ValueError(f"batch_fn gives batches of {inputs.batch_size}, train.batch_size is {train.batch_size}")
-  state = jax.jit(lambda x: create_train_state(model, optimizer, x, train.seed))(inputs)
+  state = jax.jit(lambda x: create_train_state(model, optimizer, x, train.seed))(example)
   if init_from is not None:
     state = state.replace(params=restore_params(init_from, state))
     state = state.replace(opt_state=optimizer.init(state.params))
+  update = make_update_fn(model, optimizer, stage, axis_name="data")
+  source: Any = _RolloutSource(state, update, mesh, config) if in_loop else _BatchSource(state, update, mesh, mode, batch_fn)
   if resume and checkpointer.latest_step() is not None:
-    state = checkpointer.restore(state)
-  step_fn = parallel_update(make_update_fn(model, optimizer, stage, axis_name="data"), mesh, mode)
-  if mode == "shard_map":
-    state = replicate(state, mesh)
+    source.restore(checkpointer)
+  else:
+    source.warmup()
+
   writer = MetricsWriter(run_dir)
-  first, last = int(state.step), train.steps if stop_at is None else min(stop_at, train.steps)
-  bar = tqdm(range(first, last), initial=first, total=train.steps, desc=stage, disable=not progress, dynamic_ncols=True)
-  tick, tick_step = time.perf_counter(), first
-  for step in bar:
-    inputs, labels = batch_fn(step)
-    if mode == "shard_map":
-      inputs, labels = shard_batch(inputs, mesh), shard_batch(labels, mesh)
-    state, metrics = step_fn(state, inputs, labels)
-    done = step + 1
-    if done % train.log_every == 0 or done == last:
+  first = int(source.state.step)
+  last = train.steps if stop_at is None else min(stop_at, train.steps)
+  bar = tqdm(total=train.steps, initial=first, desc=stage, disable=not progress, dynamic_ncols=True)
+  tick, tick_step, done = time.perf_counter(), first, first
+  while done < last:
+    metrics = source.advance()
+    before, done = done, done + source.steps_per_call
+    bar.update(source.steps_per_call)
+    if _crossed(before, done, train.log_every) or done >= last:
       metrics = jax.device_get(metrics)
       now = time.perf_counter()
-      samples_per_s = (done - tick_step) * train.batch_size / max(now - tick, 1e-9)
+      elapsed = max(now - tick, 1e-9)
+      rates = {"samples_per_s": (done - tick_step) * train.batch_size / elapsed}
+      if source.frames_per_call:
+        rates["frames_per_s"] = (done - tick_step) // source.steps_per_call * source.frames_per_call / elapsed
       tick, tick_step = now, done
-      row = writer.write(done, dict(metrics, samples_per_s=samples_per_s))
-      bar.set_postfix(loss=f"{row['total']:.4f}", samples_per_s=f"{samples_per_s:.1f}")
-    if done % train.checkpoint_every == 0 or done == last:
-      checkpointer.save(done, state, force=True)
+      row = writer.write(done, {**{k: float(v) for k, v in metrics.items()}, **rates})
+      bar.set_postfix(loss=f"{row['total']:.4f}", samples_per_s=f"{rates['samples_per_s']:.1f}")
+    if _crossed(before, done, train.checkpoint_every) or done >= last:
+      source.save(checkpointer, done)
+  bar.close()
   checkpointer.close()
-  return state
+  return source.state
 
 
 def synthetic_batch_fn(config: Config, seed: int = 0) -> BatchFn:

@@ -5,13 +5,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from brax.envs.base import Env, State
+from brax.envs.wrappers.training import VmapWrapper
 
 from mfjax.configs import get_config
 from mfjax.models import MaskFuser
 from mfjax.synthetic import random_batch
 from mfjax.train import create_train_state, make_optimizer, make_update_fn
 from mfjax.train.replay import replay_init
-from mfjax.train.rollout import LoopState, make_train_iteration
+from mfjax.train.rollout import LoopState, make_rollout, make_train_iteration
 
 
 class PointEnv(Env):
@@ -42,19 +43,23 @@ class PointEnv(Env):
 def test_rollouts_fill_the_buffer_compile_once_and_the_waypoint_loss_falls():
   config = get_config("tiny")
   model = MaskFuser(config)
-  env = PointEnv()
+  env = VmapWrapper(PointEnv())  # batched: reset takes keys [N, 2]
   template_inputs, template_labels = random_batch(jax.random.key(0), config, 1)
   template = jax.tree.map(lambda x: x[0], (template_inputs, template_labels))
 
-  def frame_fn(state):
+  def frame_one(obs):
     inputs, labels = template
-    target = 10.0 + 10.0 * state.obs  # [2] m, depends on the env state
+    target = 10.0 + 10.0 * obs  # [2] m, depends on the env state
     steps = jnp.arange(1, 5, dtype=jnp.float32)[:, None] / 4
     return inputs.replace(target_point=target), labels.replace(waypoints=0.5 * steps * target[None, :])
 
-  def policy_fn(params, state, frame, rng):
-    del params, frame
-    return jax.random.normal(rng, (2,)) - state.pipeline_state  # an "expert" with action noise
+  def frame_fn(state):
+    return jax.vmap(frame_one)(state.obs)
+
+  def policy_fn(params, state, frames, policy_state, rng):
+    del params, frames
+    noise = jax.random.normal(rng, state.pipeline_state.shape)
+    return noise - state.pipeline_state, policy_state + 1  # an "expert" with action noise; counts its calls
 
   optimizer = make_optimizer(config.optimizer, 1000)
   update = make_update_fn(model, optimizer, "imitation")
@@ -62,8 +67,9 @@ def test_rollouts_fill_the_buffer_compile_once_and_the_waypoint_loss_falls():
   iteration = jax.jit(make_train_iteration(env, frame_fn, policy_fn, update, rollout_steps, 4, batch_size=4))
   loop = LoopState(
       train=create_train_state(model, optimizer, template_inputs, 0),
-      env_state=jax.vmap(env.reset)(jax.random.split(jax.random.key(1), num_envs)),
+      env_state=env.reset(jax.random.split(jax.random.key(1), num_envs)),
       buffer=replay_init(template, capacity),
+      policy_state=jnp.zeros((num_envs,), jnp.int32),
       rng=jax.random.key_data(jax.random.key(2)),
   )
   sizes, losses = [], []
@@ -74,4 +80,29 @@ def test_rollouts_fill_the_buffer_compile_once_and_the_waypoint_loss_falls():
   assert iteration._cache_size() == 1
   assert sizes[:2] == [12, 20] and sizes[-1] == capacity  # K * N frames per iteration, then the ring is full
   assert int(loop.train.step) == 12 * 4
+  np.testing.assert_array_equal(loop.policy_state, np.full(num_envs, 12 * rollout_steps))  # carried, once per frame
   assert np.mean(losses[-3:]) < 0.5 * np.mean(losses[:3]), losses
+
+
+def test_the_policy_acts_once_per_frame_and_the_env_repeats_its_action():
+  """K frames of N envs, action_repeat sim steps each: time-major frames, per-frame policy calls, held actions."""
+  env = VmapWrapper(PointEnv())
+  num_envs, frames_per_call, repeat = 3, 4, 3
+
+  def frame_fn(state):
+    return state.pipeline_state  # [N, 2] positions at the frame
+
+  def policy_fn(params, state, frames, calls, rng):
+    del params, state, frames, rng
+    return jnp.ones((num_envs, 2)), calls + 1  # push +x, +y
+
+  rollout = jax.jit(make_rollout(env, frame_fn, policy_fn, frames_per_call, repeat))
+  state = env.reset(jax.random.split(jax.random.key(0), num_envs))
+  start = np.asarray(state.pipeline_state)
+  state, calls, frames, rewards = rollout(None, state, jnp.zeros((), jnp.int32), jax.random.key(1))
+  assert int(calls) == frames_per_call and frames.shape == (frames_per_call * num_envs, 2) and rewards.shape == (4, 3)
+  # Frame k of env n is row k * N + n, taken after k * repeat steps of 0.1 each (clipped to the box).
+  frames = np.asarray(frames).reshape(frames_per_call, num_envs, 2)
+  for k in range(frames_per_call):
+    np.testing.assert_allclose(frames[k], np.clip(start + 0.1 * repeat * k, -1, 1), atol=1e-5)
+  np.testing.assert_allclose(state.pipeline_state, np.clip(start + 0.1 * repeat * frames_per_call, -1, 1), atol=1e-5)

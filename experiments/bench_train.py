@@ -1,0 +1,112 @@
+"""Benchmark (not a test): in-loop training throughput of a preset on this machine.
+
+    python -m experiments.bench_train                  # cpu preset, both stages
+    python -m experiments.bench_train --stages imitation --repeats 5
+
+For each stage it compiles, once, the same jitted shard_map iteration that
+`experiments.pretrain` / `experiments.train` run (rollout of
+rollout.num_envs x rollout.frames_per_iteration frames in the driving world,
+replay write, rollout.updates_per_iteration updates) and, separately, the
+rollout alone and the update alone on the same devices. It prints medians of
+`--repeats` timed calls:
+
+  * train samples/s (global batch x updates / iteration time);
+  * the update's FLOPs (as XLA counts them) per second, as a fraction of this
+    machine's fp32 matmul peak measured in the same run;
+  * rollout frames/s inside the loop (sensors, expert labels, world steps),
+    and the share of the iteration the rollout takes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import jax
+import jax.numpy as jnp
+
+from mfjax import benchmarking
+from mfjax.configs import get_config
+from mfjax.models import MaskFuser
+from mfjax.synthetic import random_batch
+from mfjax.train import create_train_state, data_mesh, make_optimizer, make_update_fn, parallel_update, replicate
+from mfjax.train.driving import DrivingWorld
+from mfjax.train.rollout import make_rollout
+
+
+def bench_stage(config, stage: str, repeats: int, peak: float, devices=None) -> dict:
+  mesh = data_mesh(devices)
+  model = MaskFuser(config)
+  optimizer = make_optimizer(config.optimizer, config.train.steps)
+  batch = config.train.batch_size
+  inputs, labels = random_batch(jax.random.key(0), config, batch)
+  state = jax.jit(lambda x: create_train_state(model, optimizer, x, 0))(inputs)
+  update = make_update_fn(model, optimizer, stage, axis_name="data")
+
+  # The update alone, on a fixed batch (what the FLOP count refers to).
+  step = parallel_update(update, mesh)
+  compiled, flops = benchmarking.compile_with_flops(step, replicate(state, mesh), inputs, labels)
+  update_s = benchmarking.median(benchmarking.time_calls(compiled, replicate(state, mesh), inputs, labels, repeats=repeats))
+
+  # The rollout alone (one device's share of envs, unsharded).
+  world = DrivingWorld(config)
+  loop = world.init_loop(replicate(state, mesh), mesh, seed=0)
+  rollout = config.rollout
+  record = jax.jit(make_rollout(world.env, world.frame_fn, world.policy_fn, rollout.frames_per_iteration,
+                                rollout.action_repeat))
+  local = jax.tree.map(lambda x: x[0], (loop.env_state, loop.policy_state))
+  rollout_s = benchmarking.median(benchmarking.time_calls(
+      lambda: record(state.params, local[0], local[1], jax.random.key(1)), repeats=repeats))
+  frames_per_call = rollout.num_envs // mesh.devices.size * rollout.frames_per_iteration
+
+  # The full iteration as the training loop runs it.
+  iteration = world.parallel_iteration(update, mesh, loop)
+  holder = {"loop": loop}
+
+  def call():
+    holder["loop"], metrics = iteration(holder["loop"])
+    return metrics
+
+  iteration_s = benchmarking.median(benchmarking.time_calls(call, repeats=repeats))
+  updates = rollout.updates_per_iteration
+  return {
+      "stage": stage, "preset": config.name, "devices": mesh.devices.size, "batch": batch,
+      "num_envs": rollout.num_envs, "frames_per_iteration": rollout.num_envs * rollout.frames_per_iteration,
+      "updates_per_iteration": updates, "iteration_ms": 1e3 * iteration_s,
+      "train_samples_per_s": batch * updates / iteration_s,
+      "update_ms": 1e3 * update_s, "update_gflop": flops / 1e9, "update_gflops_per_s": flops / update_s / 1e9,
+      "update_peak_fraction": flops / update_s / peak,
+      "loop_peak_fraction": flops * updates / iteration_s / peak,
+      "rollout_ms": 1e3 * rollout_s, "rollout_frames_per_s": frames_per_call / rollout_s,
+      "loop_frames_per_s": rollout.num_envs * rollout.frames_per_iteration / iteration_s,
+  }
+
+
+def main(argv=None) -> None:
+  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("--config", default="cpu")
+  parser.add_argument("--stages", default="pretrain,imitation")
+  parser.add_argument("--repeats", type=int, default=5)
+  parser.add_argument("--devices", type=int)
+  parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE")
+  args = parser.parse_args(argv)
+  config = get_config(args.config, overrides=args.set)
+  peak_before = benchmarking.matmul_peak_flops()
+  rows = [bench_stage(config, stage, args.repeats, peak_before, args.devices) for stage in args.stages.split(",")]
+  peak_after = benchmarking.matmul_peak_flops()
+  print(f"fp32 matmul peak: {peak_before / 1e9:.1f} GFLOP/s before, {peak_after / 1e9:.1f} after "
+        "(fractions use the first)")
+  print("| stage | iteration ms | train samples/s | update ms | update GFLOP | GFLOP/s | of peak | loop of peak "
+        "| rollout frames/s | rollout share |")
+  print("|---|---|---|---|---|---|---|---|---|---|")
+  for r in rows:
+    share = r["rollout_ms"] * r["devices"] / r["iteration_ms"] if r["devices"] == 1 else float("nan")
+    print(f"| {r['stage']} | {r['iteration_ms']:.0f} | {r['train_samples_per_s']:.2f} | {r['update_ms']:.0f} | "
+          f"{r['update_gflop']:.1f} | {r['update_gflops_per_s']:.1f} | {100 * r['update_peak_fraction']:.1f} % | "
+          f"{100 * r['loop_peak_fraction']:.1f} % | {r['rollout_frames_per_s']:.0f} | {100 * share:.0f} % |")
+  print(json.dumps({"peak_gflops": [peak_before / 1e9, peak_after / 1e9], "rows": rows}))
+
+
+if __name__ == "__main__":
+  jnp.zeros(())  # initialise the backend before timing
+  main()

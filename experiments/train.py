@@ -1,0 +1,12 @@
+"""Stage 2 of MaskFuser: driving imitation (waypoints + auxiliary losses), from a pretraining run or scratch.
+
+    python -m experiments.train --init_from runs/cpu_maskfuser_pretrain
+    python -m experiments.train --variant transfuser     # a baseline, from scratch
+
+See `python -m experiments.train --help` and mfjax/train/cli.py.
+"""
+
+from mfjax.train.cli import main
+
+if __name__ == "__main__":
+  main("imitation", prog="python -m experiments.train")

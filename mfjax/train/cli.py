@@ -1,0 +1,75 @@
+"""The command line shared by `experiments.pretrain` and `experiments.train`.
+
+    python -m experiments.pretrain                         # cpu preset, rollouts in the loop
+    python -m experiments.pretrain --config tiny --out_dir runs/tiny_pretrain
+    python -m experiments.train --init_from runs/cpu_maskfuser_pretrain
+    python -m experiments.train --variant transfuser --set train.augment_mask_ratio=0.5
+    python -m experiments.train --dataset data/cpu_expert   # offline shards (experiments.record_dataset)
+
+A run directory (`--out_dir`, default runs/<config>_<variant>_<stage>) gets
+config.json, checkpoints/, metrics.jsonl and loss_curves.png. An existing
+run is never overwritten: continue it with `--resume` or choose another
+directory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from typing import Optional, Sequence
+
+from mfjax.configs import PRESETS, VARIANTS, get_config
+from mfjax.train.step import Stage
+
+STAGE_TEXT = {
+    "pretrain": "Stage 1: masked cross-modal (MAE) pretraining: mask train.pretrain_mask_ratio of the tokens, "
+                "reconstruct the camera and LiDAR and the auxiliary labels.",
+    "imitation": "Stage 2: driving imitation: waypoint L1 plus the auxiliary losses, from --init_from (a pretraining "
+                 "run) or from scratch for baselines.",
+}
+
+
+def build_parser(stage: Stage, prog: Optional[str] = None) -> argparse.ArgumentParser:
+  parser = argparse.ArgumentParser(prog=prog, description=STAGE_TEXT[stage] + "\n\n" + __doc__.split("\n\n", 1)[1],
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("--config", default="cpu", choices=sorted(PRESETS), help="preset (default cpu)")
+  parser.add_argument("--variant", default="maskfuser", choices=sorted(VARIANTS), help="ablation variant")
+  parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                      help="dotted config overrides, e.g. train.batch_size=8 rollout.num_envs=8")
+  parser.add_argument("--steps", type=int, help="gradient steps (shortcut for --set train.steps=N)")
+  parser.add_argument("--out_dir", help="run directory (default runs/<config>_<variant>_<stage>)")
+  parser.add_argument("--resume", action="store_true", help="continue the run in --out_dir from its latest checkpoint")
+  if stage == "imitation":
+    parser.add_argument("--init_from", help="a pretraining run directory whose parameters start this run")
+  parser.add_argument("--dataset", help="train on recorded shards in this directory instead of in-loop rollouts")
+  parser.add_argument("--devices", type=int, help="devices on the 'data' axis (default all)")
+  parser.add_argument("--no_progress", action="store_true", help="no progress bar")
+  return parser
+
+
+def main(stage: Stage, argv: Optional[Sequence[str]] = None, prog: Optional[str] = None) -> str:
+  """Parses argv, trains, writes the loss curves; returns the run directory."""
+  from mfjax.train.parallel import maybe_initialize_distributed
+
+  args = build_parser(stage, prog).parse_args(argv)
+  maybe_initialize_distributed()
+  overrides = list(args.set) + ([f"train.steps={args.steps}"] if args.steps is not None else [])
+  config = get_config(args.config, args.variant, overrides)  # ConfigError names a bad field before anything is written
+  out_dir = args.out_dir or os.path.join("runs", f"{args.config}_{args.variant}_{stage}")
+  init_from = getattr(args, "init_from", None)
+  if init_from is not None and not os.path.isdir(os.path.join(init_from, "checkpoints")):
+    raise FileNotFoundError(f"--init_from {init_from}: no checkpoints/ there (expected a training run directory)")
+  batch_fn = None
+  if args.dataset is not None:
+    from mfjax.train.dataset import ShardDataset
+
+    batch_fn = ShardDataset(args.dataset, config).batch_fn(config.train.batch_size, config.train.seed)
+
+  from mfjax.train.loop import run_training
+  from mfjax.train.metrics import plot_loss_curves
+
+  state = run_training(config, stage, out_dir, batch_fn, resume=args.resume, init_from=init_from,
+                       num_devices=args.devices, progress=not args.no_progress)
+  picture = plot_loss_curves(os.path.join(out_dir, "metrics.jsonl"), os.path.join(out_dir, "loss_curves.png"))
+  print(f"{stage}: {int(state.step)} steps in {out_dir}; loss curves in {picture}")
+  return out_dir

@@ -1,0 +1,193 @@
+"""The driving world as in-loop training data: env, sensors, behaviour policy, sharded loop state.
+
+    world = DrivingWorld(config)                        # env + frame + behaviour policy of config.rollout
+    loop = world.init_loop(train_state, mesh, seed)     # envs, buffer, policies sharded over 'data'
+    iteration = world.parallel_iteration(update, mesh)  # jitted shard_map of make_train_iteration
+    loop, metrics = iteration(loop)
+
+* Env: `mfjax.sim` in its training towns, `config.rollout.world` preset,
+  batched, auto-reset to fresh scenarios (`FreshAutoResetWrapper`). The env
+  itself only computes the cheap default observation and the expert's
+  labels; the sensors run in the frame function, i.e. only on recorded
+  frames (every `action_repeat`-th sim step).
+* Frames: `mfjax.sensors.make_sensor_fn` renders camera, LiDAR and labels
+  with the episode's weather and daylight (one of 36, drawn per episode), and
+  `to_model_batch` turns them into (SensorInput, Labels); the waypoint labels
+  are the expert's for the frame's state.
+* Behaviour: the expert (`info['expert_action']`); with `rollout.dagger_beta`
+  > 0, each episode is driven with that probability by the learner (the
+  current params' waypoints through TransFuser's PID, `mfjax.control`) while
+  the expert still labels every frame (DAgger); `rollout.action_noise` adds
+  Gaussian noise to steer and throttle of whoever drives.
+* Data parallel: under `shard_map` each device holds its own envs, replay
+  ring and policy states. Their global arrays carry a leading [devices]
+  axis sharded over 'data' (`LoopState.env_state`, `.buffer`,
+  `.policy_state`); the train state and rollout rng are replicated.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from mfjax.configs import Config
+from mfjax.control import ControllerConfig, init_controller, pid_control
+from mfjax.models import MaskFuser
+from mfjax.sensors import SensorConfig, to_model_batch
+from mfjax.sensors.observe import LABEL_PREFIX, make_sensor_fn
+from mfjax.sim import create_env, get_world_config
+from mfjax.train.parallel import DATA_AXIS
+from mfjax.train.replay import replay_init
+from mfjax.train.rollout import LoopState, make_rollout, make_train_iteration
+from mfjax.train.state import TrainState
+
+
+@flax.struct.dataclass
+class BehaviourState:
+  """Per env: who drives the episode, and the learner's PID controller."""
+
+  learner_drives: jax.Array  # [N] bool, drawn per episode with probability rollout.dagger_beta
+  controller: Any  # mfjax.control.ControllerState, leaves [N, ...]
+
+
+def _split_devices(num: int, devices: int, what: str) -> int:
+  if num % devices:
+    raise ValueError(f"{what}={num} does not split over {devices} devices")
+  return num // devices
+
+
+class DrivingWorld:
+  """Env, frame function and behaviour policy of `config.rollout` (see the module docstring)."""
+
+  def __init__(self, config: Config, controller: ControllerConfig = ControllerConfig()):
+    self.config = config.validate()
+    self.rollout_config = config.rollout
+    self.world_config = get_world_config(config.rollout.world)
+    self.env = create_env(self.world_config, batch_size=None, split="train")
+    self.towns = self.env.unwrapped.towns
+    self.sensor_fn = make_sensor_fn(SensorConfig(config), self.world_config)
+    self.controller_config = controller
+    self.model = MaskFuser(config)
+
+  # -- the pieces of make_train_iteration ------------------------------------
+  def frame_fn(self, env_state) -> tuple[Any, Any]:
+    """(SensorInput, Labels) of the batched envs' current states."""
+    obs, labels = jax.vmap(lambda world: self.sensor_fn(world, self.towns))(env_state.pipeline_state)
+    info = {"expert_waypoints": env_state.info["expert_waypoints"], **{LABEL_PREFIX + k: v for k, v in labels.items()}}
+    return to_model_batch(obs, info, self.config)
+
+  def policy_fn(self, params, env_state, frames, state: BehaviourState, rng: jax.Array):
+    """Actions [N, 3] (steer, throttle, brake) of the behaviour policy, and its new state."""
+    rollout = self.rollout_config
+    num = env_state.done.shape[0]
+    key_beta, key_noise = jax.random.split(rng)
+    # A new episode began where the previous step ended one: redraw the driver, reset its controller.
+    new_episode = env_state.done > 0
+    fresh = jax.vmap(lambda _: init_controller(self.controller_config))(jnp.arange(num))
+    controller = jax.tree.map(lambda f, c: jnp.where(new_episode.reshape((-1,) + (1,) * (c.ndim - 1)), f, c),
+                              fresh, state.controller)
+    learner_drives = jnp.where(new_episode, jax.random.uniform(key_beta, (num,)) < rollout.dagger_beta,
+                               state.learner_drives)
+    actions = env_state.info["expert_action"]
+    if rollout.dagger_beta > 0.0:
+      inputs, _ = frames
+      predictions, _ = self.model.apply(params, inputs)
+      speed = env_state.pipeline_state.ego.speed
+      steer, throttle, brake, controller = jax.vmap(
+          lambda w, v, c: pid_control(w, v, c, self.controller_config))(predictions.waypoints, speed, controller)
+      learner = jnp.stack([steer, throttle, brake], axis=-1)
+      actions = jnp.where(learner_drives[:, None], learner, actions)
+    if rollout.action_noise > 0.0:
+      noise = rollout.action_noise * jax.random.normal(key_noise, (num, 2))
+      actions = jnp.concatenate([jnp.clip(actions[:, :1] + noise[:, :1], -1.0, 1.0),
+                                 jnp.clip(actions[:, 1:2] + noise[:, 1:], 0.0, 1.0), actions[:, 2:]], axis=-1)
+    return actions, BehaviourState(learner_drives=learner_drives, controller=controller)
+
+  # -- state -----------------------------------------------------------------
+  def _init_device(self, rng: jax.Array, devices: int) -> tuple[Any, Any, BehaviourState]:
+    """One device's envs, empty replay ring and policy states (no device axis)."""
+    rollout = self.rollout_config
+    num = _split_devices(rollout.num_envs, devices, "rollout.num_envs")
+    capacity = _split_devices(rollout.replay_capacity, devices, "rollout.replay_capacity")
+    key_env, key_beta = jax.random.split(rng)
+    env_state = self.env.reset(jax.random.split(key_env, num))
+    example = jax.tree.map(lambda x: jnp.zeros(x.shape[1:], x.dtype), jax.eval_shape(self.frame_fn, env_state))
+    buffer = replay_init(example, capacity)
+    controller = jax.vmap(lambda _: init_controller(self.controller_config))(jnp.arange(num))
+    policy = BehaviourState(learner_drives=jax.random.uniform(key_beta, (num,)) < rollout.dagger_beta,
+                            controller=controller)
+    return env_state, buffer, policy
+
+  def init_loop(self, train_state: TrainState, mesh: Mesh, seed: int) -> LoopState:
+    """Fresh envs, buffers and policies on every device of `mesh`, plus the replicated train state."""
+    devices = mesh.devices.size
+    keys = jax.random.split(jax.random.fold_in(jax.random.key(seed), 1), devices)
+    env_state, buffer, policy = jax.jit(jax.vmap(lambda k: self._init_device(k, devices)))(keys)
+    loop = LoopState(train=train_state, env_state=env_state, buffer=buffer, policy_state=policy,
+                     rng=jax.random.key_data(jax.random.fold_in(jax.random.key(seed), 2)))
+    return jax.device_put(loop, self.loop_shardings(loop, mesh))
+
+  @staticmethod
+  def loop_specs(loop: LoopState) -> LoopState:
+    """PartitionSpecs: per-device leaves sharded on their leading [devices] axis, the rest replicated."""
+    return LoopState(
+        train=jax.tree.map(lambda _: P(), loop.train),
+        env_state=jax.tree.map(lambda _: P(DATA_AXIS), loop.env_state),
+        buffer=jax.tree.map(lambda _: P(DATA_AXIS), loop.buffer),
+        policy_state=jax.tree.map(lambda _: P(DATA_AXIS), loop.policy_state),
+        rng=P(),
+    )
+
+  def loop_shardings(self, loop: LoopState, mesh: Mesh) -> LoopState:
+    return jax.tree.map(lambda spec: NamedSharding(mesh, spec), self.loop_specs(loop),
+                        is_leaf=lambda x: isinstance(x, P))
+
+  # -- compiled functions ------------------------------------------------------
+  def _local(self, fn):
+    """Wraps fn(loop without device axis) -> (loop, out) for shard_map blocks of size 1 on the device axis."""
+
+    def wrapped(loop: LoopState):
+      squeeze = lambda tree: jax.tree.map(lambda x: x[0], tree)
+      expand = lambda tree: jax.tree.map(lambda x: x[None], tree)
+      local = loop.replace(env_state=squeeze(loop.env_state), buffer=squeeze(loop.buffer),
+                           policy_state=squeeze(loop.policy_state))
+      local, out = fn(local)
+      return local.replace(env_state=expand(local.env_state), buffer=expand(local.buffer),
+                           policy_state=expand(local.policy_state)), out
+
+    return wrapped
+
+  def parallel_iteration(self, update, mesh: Mesh, abstract_loop: LoopState):
+    """jit(shard_map(make_train_iteration)): K frames per env, then M updates of the per-device batch."""
+    rollout, train = self.rollout_config, self.config.train
+    batch = _split_devices(train.batch_size, mesh.devices.size, "train.batch_size")
+    iteration = make_train_iteration(self.env, self.frame_fn, self.policy_fn, update, rollout.frames_per_iteration,
+                                     rollout.updates_per_iteration, batch, rollout.action_repeat, axis_name=DATA_AXIS)
+    specs = self.loop_specs(abstract_loop)
+    mapped = jax.shard_map(self._local(iteration), mesh=mesh, in_specs=(specs,), out_specs=(specs, P()),
+                           check_vma=False)
+    return jax.jit(mapped, donate_argnums=0)
+
+  def parallel_warmup(self, mesh: Mesh, abstract_loop: LoopState):
+    """jit(shard_map(...)): records one iteration's frames into the buffers, no update."""
+    from mfjax.train.replay import replay_add
+
+    rollout = make_rollout(self.env, self.frame_fn, self.policy_fn, self.rollout_config.frames_per_iteration,
+                           self.rollout_config.action_repeat)
+
+    def warm(loop: LoopState):
+      rng = jax.random.wrap_key_data(loop.rng)
+      rng, key = jax.random.split(rng)
+      key = jax.random.fold_in(key, jax.lax.axis_index(DATA_AXIS))
+      env_state, policy, frames, _ = rollout(loop.train.params, loop.env_state, loop.policy_state, key)
+      buffer = replay_add(loop.buffer, frames)
+      loop = loop.replace(env_state=env_state, policy_state=policy, buffer=buffer, rng=jax.random.key_data(rng))
+      return loop, jax.lax.psum(buffer.size, DATA_AXIS)
+
+    specs = self.loop_specs(abstract_loop)
+    mapped = jax.shard_map(self._local(warm), mesh=mesh, in_specs=(specs,), out_specs=(specs, P()), check_vma=False)
+    return jax.jit(mapped, donate_argnums=0)

@@ -1,0 +1,128 @@
+"""Training on the driving world in the loop: the CLI stages, exact resume, the behaviour policy, bad input."""
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mfjax.configs import ConfigError, get_config
+from mfjax.train import read_metrics, run_training
+from mfjax.train.cli import main
+
+
+def _max_diff(a, b):
+  return max(float(np.max(np.abs(np.asarray(x) - np.asarray(y)))) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+@pytest.mark.slow
+def test_pretrain_then_train_through_the_entry_points(tmp_path):
+  pre, imi = str(tmp_path / "pre"), str(tmp_path / "imi")
+  main("pretrain", ["--config", "tiny", "--out_dir", pre, "--no_progress"])
+  rows = read_metrics(os.path.join(pre, "metrics.jsonl"))
+  assert [r["step"] for r in rows] == [1, 2, 3, 4]
+  assert all(r["reconstruction_image"] > 0 and r["reconstruction_lidar"] > 0 for r in rows)
+  # 4 warm-up frames, then 2 envs x 1 frame per iteration into a ring of 8.
+  assert [r["buffer_size"] for r in rows] == [6.0, 8.0, 8.0, 8.0]
+  assert all(np.isfinite(r["total"]) and r["samples_per_s"] > 0 and r["frames_per_s"] > 0 for r in rows)
+  assert sorted(os.listdir(os.path.join(pre, "checkpoints"))) == ["2", "4"]
+  assert os.path.getsize(os.path.join(pre, "loss_curves.png")) > 5_000
+  assert json.load(open(os.path.join(pre, "config.json")))["rollout"]["world"] == "tiny"
+
+  main("imitation", ["--config", "tiny", "--init_from", pre, "--out_dir", imi, "--no_progress", "--steps", "2"])
+  rows = read_metrics(os.path.join(imi, "metrics.jsonl"))
+  assert [r["step"] for r in rows] == [1, 2] and "reconstruction_image" not in rows[0]
+  assert rows[0]["waypoints"] > 0
+
+  # A second pretraining run into the same directory refuses before touching anything.
+  before = sorted(os.listdir(os.path.join(pre, "checkpoints")))
+  with pytest.raises(FileExistsError, match="--resume"):
+    main("pretrain", ["--config", "tiny", "--out_dir", pre, "--no_progress"])
+  assert sorted(os.listdir(os.path.join(pre, "checkpoints"))) == before
+
+
+@pytest.mark.slow
+def test_in_loop_run_killed_and_resumed_ends_where_an_uninterrupted_one_does(tmp_path):
+  """Resume restores the envs, the replay ring and the rollout rng, so later frames and updates match."""
+  config = get_config("tiny")
+  full = run_training(config, "imitation", str(tmp_path / "full"), progress=False)
+  run_training(config, "imitation", str(tmp_path / "split"), stop_at=2, progress=False)
+  resumed = run_training(config, "imitation", str(tmp_path / "split"), resume=True, progress=False)
+  assert int(resumed.step) == int(full.step) == 4
+  assert _max_diff(resumed.params, full.params) == 0.0
+  full_rows = read_metrics(str(tmp_path / "full" / "metrics.jsonl"))
+  split_rows = read_metrics(str(tmp_path / "split" / "metrics.jsonl"))
+  assert [r["total"] for r in split_rows] == [r["total"] for r in full_rows]
+
+
+def test_bad_arguments_fail_before_anything_is_written(tmp_path):
+  out = tmp_path / "run"
+  with pytest.raises(ConfigError, match="rollout.num_envs"):
+    main("pretrain", ["--config", "tiny", "--set", "rollout.num_envs=0", "--out_dir", str(out)])
+  with pytest.raises(ConfigError, match="no field"):
+    main("pretrain", ["--config", "tiny", "--set", "rollout.num_env=2", "--out_dir", str(out)])
+  with pytest.raises(FileNotFoundError, match="--init_from"):
+    main("imitation", ["--config", "tiny", "--init_from", str(tmp_path / "missing"), "--out_dir", str(out)])
+  with pytest.raises(FileNotFoundError, match="does not exist"):
+    main("imitation", ["--config", "tiny", "--dataset", str(tmp_path / "missing"), "--out_dir", str(out)])
+  with pytest.raises(ConfigError, match="replay_capacity"):
+    get_config("tiny", overrides=["rollout.replay_capacity=1"])
+  assert not out.exists()
+
+
+def test_behaviour_policy_expert_dagger_and_noise():
+  """beta 0: exactly the expert; beta 1: the learner's waypoints through the PID; noise stays in the action box."""
+  from mfjax.control import ControllerConfig, init_controller, pid_control
+  from mfjax.models import MaskFuser
+  from mfjax.synthetic import random_batch
+  from mfjax.train import create_train_state, make_optimizer
+  from mfjax.train.driving import DrivingWorld
+  from mfjax.train.parallel import data_mesh
+
+  config = get_config("tiny", overrides=["rollout.dagger_beta=1.0"])
+  model = MaskFuser(config)
+  state = create_train_state(model, make_optimizer(config.optimizer, 4), random_batch(jax.random.key(0), config, 1)[0], 0)
+  world = DrivingWorld(config)
+  loop = world.init_loop(state, data_mesh(1), seed=0)
+  env_state = jax.tree.map(lambda x: x[0], loop.env_state)
+  policy_state = jax.tree.map(lambda x: x[0], loop.policy_state)
+  assert bool(np.all(policy_state.learner_drives))
+  frames = jax.jit(world.frame_fn)(env_state)
+  inputs, labels = frames
+  assert inputs.image.shape == (2, 32, 128, 3) and labels.waypoints.shape == (2, 4, 2)
+  np.testing.assert_array_equal(labels.waypoints, env_state.info["expert_waypoints"])
+  key = jax.random.key(3)
+
+  actions, _ = jax.jit(world.policy_fn)(state.params, env_state, frames, policy_state, key)
+  waypoints = model.apply(state.params, inputs)[0].waypoints
+  controller = ControllerConfig()
+  expected = jax.vmap(lambda w, v: jnp.stack(pid_control(w, v, init_controller(controller), controller)[:3]))(
+      waypoints, env_state.pipeline_state.ego.speed)
+  np.testing.assert_allclose(actions, expected, atol=1e-5)
+
+  expert = DrivingWorld(get_config("tiny"))
+  actions, _ = jax.jit(expert.policy_fn)(state.params, env_state, frames, policy_state, key)
+  np.testing.assert_array_equal(actions, env_state.info["expert_action"])
+
+  noisy = DrivingWorld(get_config("tiny", overrides=["rollout.action_noise=2.0"]))
+  actions, _ = jax.jit(noisy.policy_fn)(state.params, env_state, frames, policy_state, key)
+  actions, reference = np.asarray(actions), np.asarray(env_state.info["expert_action"])
+  assert np.all(np.abs(actions[:, 0]) <= 1) and np.all((actions[:, 1] >= 0) & (actions[:, 1] <= 1))
+  assert np.any(actions[:, :2] != reference[:, :2]) and np.array_equal(actions[:, 2], reference[:, 2])
+
+
+@pytest.mark.slow
+def test_recorded_dataset_trains_through_the_entry_point(tmp_path):
+  from experiments import record_dataset
+
+  data, run = str(tmp_path / "data"), str(tmp_path / "run")
+  record_dataset.main(["--config", "tiny", "--frames", "6", "--shard_frames", "4", "--out", data])
+  assert sorted(os.listdir(data)) == ["meta.json", "shard_00000.npz", "shard_00001.npz"]
+  assert json.load(open(os.path.join(data, "meta.json")))["frames"] == 6
+  with pytest.raises(FileExistsError, match="already holds shards"):
+    record_dataset.main(["--config", "tiny", "--frames", "4", "--out", data])
+  main("imitation", ["--config", "tiny", "--dataset", data, "--steps", "2", "--out_dir", run, "--no_progress"])
+  rows = read_metrics(os.path.join(run, "metrics.jsonl"))
+  assert [r["step"] for r in rows] == [1, 2] and "frames_per_s" not in rows[0]
