@@ -108,18 +108,25 @@ def episode_key(world) -> jax.Array:
 
 
 def make_sensor_fn(sensors: SensorConfig, world_config):
-  """(world, towns) -> (observation dict, label dict) of one env; see the module docstring for keys."""
+  """(world, towns, conditions=None) -> (observation dict, label dict) of one env; keys in the module docstring.
+
+  `conditions` ([] int32 in [0, 36), may be traced) overrides the weather x
+  daylight preset of the frame (closed-loop suites give each route its own);
+  None uses `sensors.conditions`, or the episode's draw when that is None.
+  """
   from mfjax.sim.env import target_point_ego  # the sim's ego-frame target point
 
   config = sensors.config
   patch_px = 8 * config.model.patch_size
 
-  def sensor_fn(world, towns) -> tuple[dict, dict]:
+  def sensor_fn(world, towns, conditions=None) -> tuple[dict, dict]:
     scene = scene_from_world(world, towns, world_config, sensors.budget)
     ground = ground_map(towns, world_config)
     key = episode_key(world)
     key_conditions, key_damage, key_noise = jax.random.split(key, 3)
-    if sensors.conditions is None:
+    if conditions is not None:
+      index = jnp.asarray(conditions, jnp.int32)
+    elif sensors.conditions is None:
       index = jax.random.randint(key_conditions, (), 0, conditions_lib.NUM_CONDITIONS)
     else:
       index = jnp.asarray(sensors.conditions, jnp.int32)

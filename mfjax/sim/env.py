@@ -79,8 +79,12 @@ class DrivingEnv(brax.envs.Env):
   def reset(self, rng: jax.Array) -> State:
     return self.reset_to(rng)
 
-  def reset_to(self, rng: jax.Array, town: jax.Array | None = None, route: jax.Array | None = None) -> State:
-    """Reset with an optional fixed town index (into all towns) and route index.
+  def reset_to(self, rng: jax.Array, town: jax.Array | None = None, route: jax.Array | None = None,
+               route_length_m: jax.Array | float | None = None) -> State:
+    """Reset with an optional fixed town index (into all towns), route index and route-length cap (m).
+
+    With `route_length_m`, only the first min(cap, length) m of the route count
+    (completion, the 'completed' end, the timeout); see `world.reset_world`.
 
     `rng` may be a raw uint32 key (`jax.random.PRNGKey`, brax's convention) or
     a typed key (`jax.random.key`); the world keeps raw keys.
@@ -88,7 +92,8 @@ class DrivingEnv(brax.envs.Env):
     if jax.dtypes.issubdtype(rng.dtype, jax.dtypes.prng_key):
       rng = jax.random.key_data(rng)
     rng_world, rng_next = jax.random.split(rng)
-    world = world_lib.reset_world(self.towns, rng_world, self.config, self.town_choices, town=town, route=route)
+    world = world_lib.reset_world(self.towns, rng_world, self.config, self.town_choices, town=town, route=route,
+                                  route_length_m=route_length_m)
     metrics = {key: jnp.zeros(()) for key in METRIC_KEYS}
     metrics["route_completion"] = world.progress.completion
     return State(pipeline_state=world, obs=self.observation_fn(world, self.towns), reward=jnp.zeros(()),

@@ -56,6 +56,9 @@ class WorldState:
   progress: RouteProgress
   infractions: inf_lib.InfractionState
   rng: jax.Array  # [2] uint32 key
+  # [] m, the length that route completion, the 'completed' end and the timeout use: the route's full length,
+  # or less when reset with a cap (`reset_world(..., route_length_m=...)`); the route's geometry is unchanged.
+  route_length: jax.Array
 
   @property
   def clock(self) -> jax.Array:
@@ -71,10 +74,10 @@ def ego_obstacle(ego: EgoState, config: WorldConfig) -> dict:
   }
 
 
-def _progress(towns: Town, k, r, index, plan_index, ego: EgoState, config: WorldConfig) -> RouteProgress:
+def _progress(towns: Town, k, r, index, plan_index, ego: EgoState, route_length, config: WorldConfig) -> RouteProgress:
   index, distance, lateral = routes_lib.update_progress(towns, k, r, index, ego.position)
-  progress_m = routes_lib.route_arc(towns, k, r, index, config.route_spacing_m)
-  completion = inf_lib.route_completion(progress_m, towns.routes.length[k, r], config)
+  progress_m = jnp.minimum(routes_lib.route_arc(towns, k, r, index, config.route_spacing_m), route_length)
+  completion = inf_lib.route_completion(progress_m, route_length, config)
   plan_index, target, command = routes_lib.plan_target(towns, k, r, plan_index, ego.position,
                                                         config.planner_min_distance_m, config.planner_max_distance_m)
   return RouteProgress(index=index, plan_index=plan_index, progress_m=progress_m, completion=completion,
@@ -82,10 +85,16 @@ def _progress(towns: Town, k, r, index, plan_index, ego: EgoState, config: World
 
 
 def reset_world(towns: Town, rng: jax.Array, config: WorldConfig, town_choices: jax.Array,
-                town: jax.Array | None = None, route: jax.Array | None = None) -> WorldState:
+                town: jax.Array | None = None, route: jax.Array | None = None,
+                route_length_m: jax.Array | float | None = None) -> WorldState:
   """A fresh episode: a town from `town_choices` [C] int32 (or `town`), a route (or `route`), new traffic.
 
   The ego starts at rest on the route's first point, facing along it.
+  `route_length_m` ([] m, or None for the full route) caps the length that
+  counts: the route is completed (RC 100) after min(cap, length) m, and its
+  timeout is timeout_s_per_m * min(cap, length) + timeout_base_s. The
+  route's points, the route planner's targets and the expert are unchanged,
+  so a capped route is the first min(cap, length) m of the full route.
   """
   rng, rng_town, rng_route, rng_clock, rng_cars, rng_peds = jax.random.split(rng, 6)
   if town is None:
@@ -101,12 +110,16 @@ def reset_world(towns: Town, rng: jax.Array, config: WorldConfig, town_choices: 
   vehicles = traffic.spawn_vehicles(towns, k, rng_cars, ego.box_center(config), config)
   pedestrians = peds_lib.spawn_pedestrians(towns, k, rng_peds, config)
   zero_i = jnp.zeros((), jnp.int32)
-  progress = _progress(towns, k, r, zero_i, zero_i, ego, config)
+  route_length = towns.routes.length[k, r]
+  if route_length_m is not None:
+    route_length = jnp.minimum(route_length, jnp.asarray(route_length_m, route_length.dtype))
+  progress = _progress(towns, k, r, zero_i, zero_i, ego, route_length, config)
   cycle = 4 * (config.traffic.green_s + config.traffic.yellow_s + config.traffic.all_red_s)
   return WorldState(
       town=k, route=r, time=jnp.zeros(()), clock_offset=jax.random.uniform(rng_clock, (), maxval=cycle), step=zero_i,
       ego=ego, vehicles=vehicles, pedestrians=pedestrians, progress=progress,
-      infractions=inf_lib.initial_infractions(config.traffic.num_vehicles, config.traffic.num_pedestrians), rng=rng)
+      infractions=inf_lib.initial_infractions(config.traffic.num_vehicles, config.traffic.num_pedestrians), rng=rng,
+      route_length=route_length)
 
 
 def step_world(towns: Town, state: WorldState, action: jax.Array, config: WorldConfig) -> tuple[WorldState, dict]:
@@ -149,7 +162,7 @@ def step_world(towns: Town, state: WorldState, action: jax.Array, config: WorldC
   # 3. Time, progress, infractions.
   time = state.time + config.dt
   running = state.infractions.status == inf_lib.RUNNING
-  progress = _progress(towns, k, r, state.progress.index, state.progress.plan_index, ego, config)
+  progress = _progress(towns, k, r, state.progress.index, state.progress.plan_index, ego, state.route_length, config)
   # Once the route has ended (completed, deviated, blocked, timed out) its progress is frozen.
   progress = jax.tree.map(lambda new, old: jnp.where(running, new, old), progress, state.progress)
   center = ego.box_center(config)
@@ -165,7 +178,7 @@ def step_world(towns: Town, state: WorldState, action: jax.Array, config: WorldC
       state.infractions, time=time, hit_vehicle=hit_vehicle & running, hit_pedestrian=hit_pedestrian & running,
       hit_static=blocked & running, red_light=red & running, step_m=jnp.where(running, step_m, 0.0),
       outside=outside, speed=ego.speed, distance_to_route=progress.distance, completion=progress.completion,
-      route_length=towns.routes.length[k, r], config=config)
+      route_length=state.route_length, config=config)
   events["progress_m"] = progress.progress_m - state.progress.progress_m
   new_state = state.replace(time=time, step=state.step + 1, ego=ego, vehicles=vehicles, pedestrians=pedestrians,
                             progress=progress, infractions=infractions, rng=rng)

@@ -1,0 +1,73 @@
+"""Closed-loop evaluation on a versioned route suite: driving score, route completion, infractions, GIFs.
+
+    python -m experiments.closed_loop                                   # expert + the embedded cpu model, smoke suite
+    python -m experiments.closed_loop --checkpoint runs/cpu_imitation   # expert + your trained model
+    python -m experiments.closed_loop --checkpoint RUN --agent model --suite longset6 \
+        --mask_ratios 0,0.25,0.5,0.75 --repeats 3 --gif_routes 0,1
+
+Writes results.json, results.md (DS / RC / IS and infractions per km per mask
+ratio, mean +- std over repeats) and GIFs into --out_dir (default
+runs/closed_loop/<suite>_<timestamp>); an existing results.json is never
+overwritten. See mfjax/eval/README.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+
+def _floats(text: str) -> list[float]:
+  return [float(x) for x in text.split(",") if x.strip()]
+
+
+def _ints(text: str) -> list[int]:
+  return [int(x) for x in text.split(",") if x.strip()]
+
+
+def main(argv=None) -> dict:
+  from mfjax.eval.suites import SUITES
+
+  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("--checkpoint", default=None,
+                      help="training run directory or exported model (default: the embedded cpu-preset model, "
+                           "mfjax/assets/cpu_imitation, when it is installed)")
+  parser.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
+  parser.add_argument("--agent", choices=("expert", "model"), default=None,
+                      help="only this agent (default: the expert, plus the model when --checkpoint is given)")
+  parser.add_argument("--suite", choices=sorted(SUITES), default="smoke")
+  parser.add_argument("--world", choices=("cpu", "paper", "tiny"), default="cpu")
+  parser.add_argument("--mask_ratios", type=_floats, default=[0.0], help="model sensor-damage ratios, e.g. 0,0.25,0.5,0.75")
+  parser.add_argument("--repeats", type=int, default=1)
+  parser.add_argument("--out_dir", default=None)
+  parser.add_argument("--gif_routes", type=_ints, default=[], help="suite route indices to render as GIFs, e.g. 0,1")
+  parser.add_argument("--quiet", action="store_true")
+  args = parser.parse_args(argv)
+
+  from mfjax.eval import ExpertAgent, get_suite, model_agent
+  from mfjax.eval.report import run_closed_loop
+
+  from mfjax.train.export import EMBEDDED_MODEL, load_model
+
+  checkpoint = args.checkpoint
+  if checkpoint is None and os.path.exists(os.path.join(EMBEDDED_MODEL, "params.msgpack")):
+    checkpoint = EMBEDDED_MODEL
+  agents = []
+  if args.agent in (None, "expert"):
+    agents.append(ExpertAgent())
+  if args.agent == "model" or (args.agent is None and checkpoint):
+    if not checkpoint:
+      parser.error("--agent model needs --checkpoint RUN_DIR")
+    config, params, label = load_model(checkpoint, args.step)
+    agents.append(model_agent(config, params, name="model-" + label.replace("@", "-")))
+  out_dir = args.out_dir or os.path.join("runs", "closed_loop", f"{args.suite}_{time.strftime('%Y%m%d_%H%M%S')}")
+  out = run_closed_loop(agents, get_suite(args.suite), args.world, args.mask_ratios, args.repeats, out_dir,
+                        args.gif_routes, verbose=not args.quiet)
+  print(out["table"])
+  print(f"wrote {out_dir}/results.json, results.md" + (f" and {len(out['gifs'])} GIFs" if out["gifs"] else ""))
+  return out
+
+
+if __name__ == "__main__":
+  main()

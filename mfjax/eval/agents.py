@@ -1,0 +1,210 @@
+"""Closed-loop agents: pure functions over explicit state pytrees.
+
+An agent is a frozen dataclass. Its fields are static: they are hashable and
+form the jit cache key. Its weights are `params`, which is left out of
+equality and hashing and is passed to the compiled loop as an argument. It
+has three methods:
+
+  init(rng, mask_ratio) -> state                       one route
+  decide(params, state, obs) -> (state, outputs)      batched [B], once per decision
+  control(params, state, env_state) -> (action, state) one route, every sim frame
+
+The closed loop (`closed_loop.py`) runs one decision every
+`decision_frames` simulator frames: it renders the sensors if
+`uses_sensors`, calls `decide` once on the whole batch, then runs
+`decision_frames` frames of `control` and `env.step`. `action` is [3]:
+steer in [-1, 1] (> 0 left), throttle in [0, 1], brake in [0, 1]. `outputs`
+is a dict of [B, ...] arrays for GIFs; an agent without a network returns {}.
+
+* `ExpertAgent`: the sim's privileged autopilot, `env_state.info['expert_action']`
+  on every frame (20 Hz, no sensors; it needs the env built with
+  compute_expert=True, which `uses_expert` asks for).
+* `ModelAgent(config)`: any `mfjax.configs` variant, including the baselines
+  `transfuser` and `image_only`. On each decision (every 2nd frame, TransFuser's
+  action repeat) it applies episode-mode sensor damage at the route's mask
+  ratio (`sensing.damage_patches`, patch side 8 * model.patch_size, key from
+  the route's key). It then runs `MaskFuser(config).apply(params, SensorInput)`
+  in driving mode and keeps the predicted waypoints [T, 2] (vehicle frame,
+  x forward, y left). On every frame `mfjax.control.agent_step` turns them into
+  controls; the controller itself skips the odd frames (it repeats its stored
+  action). Non-finite predictions (NaN params) give a full brake.
+* `ScriptedAgent`: open-loop scripted controls for tests and sanity baselines.
+  It can take the expert's steering, throttle or brake per channel, or
+  constants from its params (`ScriptedPlan`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, ClassVar, Optional
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from mfjax.configs import Config
+from mfjax.control import ControllerConfig, ControllerState, agent_step, init_controller
+from mfjax.eval.sensing import damage_patches
+from mfjax.models import MaskFuser
+from mfjax.types import SensorInput
+
+FULL_BRAKE = (0.0, 0.0, 1.0)
+
+
+# ----------------------------------------------------------------------------- expert
+
+
+@flax.struct.dataclass
+class ExpertState:
+  """The expert keeps no state of its own; `frame` counts simulator frames."""
+
+  frame: jax.Array  # [] int32
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpertAgent:
+  """The sim's privileged autopilot (info['expert_action'] every frame)."""
+
+  name: str = "expert"
+  params: Any = dataclasses.field(default=None, compare=False, hash=False, repr=False)
+
+  decision_frames: ClassVar[int] = 1
+  uses_sensors: ClassVar[bool] = False
+  uses_expert: ClassVar[bool] = True
+  model_config: ClassVar[Optional[Config]] = None
+
+  def init(self, rng: jax.Array, mask_ratio: jax.Array) -> ExpertState:
+    del rng, mask_ratio  # the expert is privileged: sensor damage does not reach it
+    return ExpertState(frame=jnp.zeros((), jnp.int32))
+
+  def decide(self, params, state: ExpertState, obs: dict) -> tuple[ExpertState, dict]:
+    del params, obs
+    return state, {}
+
+  def control(self, params, state: ExpertState, env_state) -> tuple[jax.Array, ExpertState]:
+    del params
+    return env_state.info["expert_action"], state.replace(frame=state.frame + 1)
+
+
+# ----------------------------------------------------------------------------- scripted
+
+
+@flax.struct.dataclass
+class ScriptedPlan:
+  """Params of a `ScriptedAgent`: per channel (steer, throttle, brake) a constant or the expert's value."""
+
+  action: jax.Array  # [3] steer [-1, 1], throttle [0, 1], brake [0, 1], used where use_expert is False
+  use_expert: jax.Array  # [3] bool, take the expert's value of that channel instead
+
+  @classmethod
+  def make(cls, steer: float | None = 0.0, throttle: float | None = 0.0, brake: float | None = 0.0) -> "ScriptedPlan":
+    """None for a channel means: the expert's value."""
+    values = (steer, throttle, brake)
+    return cls(action=jnp.asarray([0.0 if v is None else v for v in values], jnp.float32),
+               use_expert=jnp.asarray([v is None for v in values]))
+
+
+@dataclasses.dataclass(frozen=True)
+class ScriptedAgent:
+  """Scripted open-loop controls (params: `ScriptedPlan`); one compile serves every plan."""
+
+  name: str = "scripted"
+  params: Any = dataclasses.field(default=None, compare=False, hash=False, repr=False)
+
+  decision_frames: ClassVar[int] = 1
+  uses_sensors: ClassVar[bool] = False
+  uses_expert: ClassVar[bool] = True
+  model_config: ClassVar[Optional[Config]] = None
+
+  def init(self, rng: jax.Array, mask_ratio: jax.Array) -> ExpertState:
+    del rng, mask_ratio
+    return ExpertState(frame=jnp.zeros((), jnp.int32))
+
+  def decide(self, params, state: ExpertState, obs: dict) -> tuple[ExpertState, dict]:
+    del params, obs
+    return state, {}
+
+  def control(self, params: ScriptedPlan, state: ExpertState, env_state) -> tuple[jax.Array, ExpertState]:
+    action = jnp.where(params.use_expert, env_state.info["expert_action"], params.action)
+    return action, state.replace(frame=state.frame + 1)
+
+
+# ----------------------------------------------------------------------------- learned model
+
+
+@flax.struct.dataclass
+class ModelAgentState:
+  """A model agent's state for one route (add a leading [B] in the loop)."""
+
+  controller: ControllerState
+  waypoints: jax.Array  # [T, 2] m, vehicle frame (x forward, y left), the latest prediction
+  damage_key: jax.Array  # [2] uint32, the route's sensor-damage key (episode mode)
+  mask_ratio: jax.Array  # [] float32, fraction of camera and BEV patches blanked
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelAgent:
+  """A MaskFuser-family network driven by TransFuser's PID controller (see module docstring)."""
+
+  config: Config
+  controller: ControllerConfig = ControllerConfig()
+  name: str = "model"
+  params: Any = dataclasses.field(default=None, compare=False, hash=False, repr=False)
+
+  uses_sensors: ClassVar[bool] = True
+  uses_expert: ClassVar[bool] = False
+
+  @property
+  def decision_frames(self) -> int:
+    return self.controller.action_repeat
+
+  @property
+  def model_config(self) -> Config:
+    return self.config
+
+  @property
+  def patch_px(self) -> int:
+    return 8 * self.config.model.patch_size
+
+  def init(self, rng: jax.Array, mask_ratio: jax.Array) -> ModelAgentState:
+    """rng: [2] uint32 route key; mask_ratio: [] in [0, 1]."""
+    steps = self.config.model.num_waypoints
+    return ModelAgentState(controller=init_controller(self.controller), waypoints=jnp.zeros((steps, 2), jnp.float32),
+                           damage_key=jax.random.fold_in(rng, 0xDA4A6E), mask_ratio=jnp.asarray(mask_ratio, jnp.float32))
+
+  def inputs(self, state: ModelAgentState, obs: dict) -> tuple[SensorInput, jax.Array, jax.Array]:
+    """[B] observations -> (damaged SensorInput, image mask [B, h, w], BEV mask [B, s, s])."""
+    image, bev, image_mask, bev_mask = jax.vmap(damage_patches, in_axes=(0, 0, 0, 0, None))(
+        state.damage_key, obs["pixels/camera"], obs["lidar/bev"], state.mask_ratio, self.patch_px)
+    inputs = SensorInput(image=image, lidar_bev=bev, target_point=obs["target_point"],
+                         lidar_points=obs["lidar/points"], lidar_valid=obs["lidar/valid"])
+    return inputs, image_mask, bev_mask
+
+  def decide(self, params, state: ModelAgentState, obs: dict) -> tuple[ModelAgentState, dict]:
+    """One network call on the batch: obs leaves [B, ...] (keys of `sensing.make_route_sensor_fn`)."""
+    inputs, _, _ = self.inputs(state, obs)
+    predictions, _ = MaskFuser(self.config).apply(params, inputs)
+    waypoints = predictions.waypoints.astype(jnp.float32)  # [B, T, 2]
+    outputs = {
+        "image": inputs.image,  # [B, H, W, 3], as the network saw it (damaged)
+        "lidar_bev": inputs.lidar_bev,  # [B, S, S, 2]
+        "waypoints": waypoints,  # [B, T, 2] m, vehicle frame
+        "bev": jnp.argmax(predictions.bev, -1).astype(jnp.int8),  # [B, s, s] class
+        "semantics": jnp.argmax(predictions.semantics, -1).astype(jnp.int8),  # [B, h, w] class
+        "depth": predictions.depth,  # [B, h, w] in [0, 1]
+    }
+    return state.replace(waypoints=waypoints), outputs
+
+  def control(self, params, state: ModelAgentState, env_state) -> tuple[jax.Array, ModelAgentState]:
+    del params
+    speed = env_state.pipeline_state.ego.speed
+    steer, throttle, brake, controller = agent_step(state.waypoints, speed, state.controller, self.controller)
+    return jnp.stack([steer, throttle, brake]), state.replace(controller=controller)
+
+
+def model_agent(config: Config, params: Any, controller: ControllerConfig = ControllerConfig(), name: str = "model") -> ModelAgent:
+  """A `ModelAgent` holding `params` (from `mfjax.train.load_run` or `MaskFuser(config).init`)."""
+  return ModelAgent(config=config, controller=controller, name=name, params=params)
+
+
+AGENTS = ("expert", "model", "scripted")

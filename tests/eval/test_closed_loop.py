@@ -1,0 +1,74 @@
+"""Closed loop on the tiny world: a perfect route, exact collision penalties, and the route-ending infractions."""
+
+import jax.numpy as jnp
+import pytest
+
+from mfjax.eval import ExpertAgent, ScriptedAgent, ScriptedPlan, Suite, evaluate
+from mfjax.eval.closed_loop import eval_env
+from mfjax.eval.metrics import PENALTIES
+from mfjax.sim import get_world_config
+
+WORLD = get_world_config("tiny")
+ONE_SHORT = Suite("test_short", 1, routes_per_town=1, route_length_cap_m=30.0)
+ONE_LONG = Suite("test_long", 1, routes_per_town=1, route_length_cap_m=300.0)  # timeout 245 s > blocked 180 s
+
+
+def _empty_roads_with_parked_car(state):
+  """Only NPC car 0, parked on the route's first lane 8 m ahead of the ego's box; no pedestrians."""
+  towns = eval_env(WORLD, True).towns
+  world = state.pipeline_state
+  v = world.vehicles
+  v = v.replace(valid=jnp.zeros_like(v.valid).at[0].set(True),
+                lane=v.lane.at[0].set(towns.routes.lanes[world.town, world.route, 0]),
+                s=v.s.at[0].set(8.0 + WORLD.ego.length_m), speed=jnp.zeros_like(v.speed),
+                speed_factor=jnp.zeros_like(v.speed))
+  peds = world.pedestrians.replace(valid=jnp.zeros_like(world.pedestrians.valid))
+  return state.replace(pipeline_state=world.replace(vehicles=v, pedestrians=peds))
+
+
+def test_expert_drives_a_short_route_perfectly():
+  result = evaluate(ExpertAgent(), ONE_SHORT, 0.0, 1, WORLD)
+  route = result["routes"][0]
+  assert route["status"] == "completed"
+  assert route["rc"] == 100.0 and route["penalty"] == 1.0 and route["ds"] == 100.0
+  assert all(count == 0 for count in route["infractions"].values())
+  assert result["summary"]["0.0"]["ds"] == 100.0
+  assert result["suite"]["tag"] == "test_short@v1" and route["suite"] == "test_short@v1"
+  assert 0.0 < route["end_time_s"] < 0.8 * 30.0 + 5.0
+  assert route["driven_km"] == pytest.approx(0.030, abs=0.003)
+
+
+def test_driving_through_a_parked_car_costs_exactly_one_vehicle_penalty():
+  plan = ScriptedPlan.make(steer=None, throttle=0.5, brake=0.0)  # the expert's steering, never braking
+  result = evaluate(ScriptedAgent(), ONE_SHORT, 0.0, 1, WORLD, params=plan, initial_state_fn=_empty_roads_with_parked_car)
+  route = result["routes"][0]
+  assert route["infractions"]["collisions_vehicle"] == 1
+  assert sum(route["infractions"].values()) == 1
+  assert route["status"] == "completed" and route["rc"] == 100.0 and route["outside_pct"] == 0.0
+  assert route["penalty"] == pytest.approx(PENALTIES["collisions_vehicle"])
+  assert route["ds"] == pytest.approx(100.0 * PENALTIES["collisions_vehicle"])
+  assert result["summary"]["0.0"]["infractions_per_km"]["collisions_vehicle"] == pytest.approx(1 / 0.030, rel=1e-3)
+
+
+def test_leaving_the_route_ends_it_as_deviated():
+  # Straight ahead at full throttle: the tiny world's route 0 bends away within 10 s.
+  result = evaluate(ScriptedAgent(), ONE_LONG, 0.0, 1, WORLD, params=ScriptedPlan.make(0.0, 1.0, 0.0))
+  route = result["routes"][0]
+  assert route["status"] == "deviated" and route["infractions"]["route_dev"] == 1
+  assert route["rc"] < 100.0 and route["end_time_s"] < 20.0
+  # Deviation carries no penalty factor: the penalty is that of the other events and the outside share alone.
+  expected = 1.0 - route["outside_pct"] / 100.0
+  for name, count in route["infractions"].items():
+    if name != "route_dev":
+      expected *= PENALTIES[name] ** count
+  assert route["penalty"] == pytest.approx(expected, rel=1e-5)
+  assert route["ds"] == pytest.approx(route["rc"] * route["penalty"], rel=1e-5)
+
+
+@pytest.mark.slow
+def test_braking_forever_ends_the_route_as_blocked():
+  result = evaluate(ScriptedAgent(), ONE_LONG, 0.0, 1, WORLD, params=ScriptedPlan.make(0.0, 0.0, 1.0))
+  route = result["routes"][0]
+  assert route["status"] == "blocked" and route["infractions"]["vehicle_blocked"] == 1
+  assert route["end_time_s"] == pytest.approx(WORLD.infractions.blocked_s, abs=0.1)
+  assert route["rc"] == 0.0 and route["penalty"] == 1.0 and route["ds"] == 0.0
