@@ -105,24 +105,13 @@ class ScriptedPlan:
 
 
 @dataclasses.dataclass(frozen=True)
-class ScriptedAgent:
-  """Scripted open-loop controls (params: `ScriptedPlan`); one compile serves every plan."""
+class ScriptedAgent(ExpertAgent):
+  """Scripted open-loop controls (params: `ScriptedPlan`); one compile serves every plan.
+
+  Everything but `control` is the expert's: no sensors, no state but the frame count.
+  """
 
   name: str = "scripted"
-  params: Any = dataclasses.field(default=None, compare=False, hash=False, repr=False)
-
-  decision_frames: ClassVar[int] = 1
-  uses_sensors: ClassVar[bool] = False
-  uses_expert: ClassVar[bool] = True
-  model_config: ClassVar[Optional[Config]] = None
-
-  def init(self, rng: jax.Array, mask_ratio: jax.Array) -> ExpertState:
-    del rng, mask_ratio
-    return ExpertState(frame=jnp.zeros((), jnp.int32))
-
-  def decide(self, params, state: ExpertState, obs: dict) -> tuple[ExpertState, dict]:
-    del params, obs
-    return state, {}
 
   def control(self, params: ScriptedPlan, state: ExpertState, env_state) -> tuple[jax.Array, ExpertState]:
     action = jnp.where(params.use_expert, env_state.info["expert_action"], params.action)

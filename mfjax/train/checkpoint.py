@@ -108,15 +108,20 @@ def _read_only_manager(run_dir: str) -> ocp.CheckpointManager:
   return ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(read_only=True))
 
 
-def restore_params(run_dir: str, abstract_state: Any, step: Optional[int] = None) -> Any:
-  """Params of a saved run (for `--init_from`), restored into the structure of `abstract_state`."""
+def _restore_state(run_dir: str, abstract_state: Any, step: Optional[int]) -> tuple[Any, int]:
+  """The `state` item of a run's checkpoint at `step` (None: the latest), and that step."""
   manager = _read_only_manager(run_dir)
   step = manager.latest_step() if step is None else step
   if step is None:
     raise FileNotFoundError(f"no checkpoint in {manager.directory}")
   restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(_abstract(abstract_state))))
   manager.close()
-  return restored["state"].params
+  return restored["state"], int(step)
+
+
+def restore_params(run_dir: str, abstract_state: Any, step: Optional[int] = None) -> Any:
+  """Params of a saved run (for `--init_from`), restored into the structure of `abstract_state`."""
+  return _restore_state(run_dir, abstract_state, step)[0].params
 
 
 def load_config(run_dir: str) -> Config:
@@ -139,10 +144,5 @@ def load_run(run_dir: str, step: Optional[int] = None) -> tuple[Config, Any, int
   model, optimizer = MaskFuser(config), make_optimizer(config.optimizer, config.train.steps)
   abstract = jax.eval_shape(
       lambda: create_train_state(model, optimizer, random_batch(jax.random.key(0), config, 1)[0], 0))
-  manager = _read_only_manager(run_dir)
-  step = manager.latest_step() if step is None else step
-  if step is None:
-    raise FileNotFoundError(f"no checkpoint in {manager.directory}")
-  restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(_abstract(abstract))))
-  manager.close()
-  return config, restored["state"].params, int(step)
+  state, step = _restore_state(run_dir, abstract, step)
+  return config, state.params, step
