@@ -41,7 +41,7 @@ def main(argv=None) -> dict:
   parser.add_argument("--mask_ratios", type=_floats, default=[0.0], help="model sensor-damage ratios, e.g. 0,0.25,0.5,0.75")
   parser.add_argument("--repeats", type=int, default=1)
   parser.add_argument("--out_dir", default=None)
-  parser.add_argument("--gif_routes", type=_ints, default=[], help="suite route indices to render as GIFs, e.g. 0,1")
+  parser.add_argument("--gif_routes", type=_ints, default=[0], help="suite route indices to render as GIFs (default 0; \"\" for none)")
   parser.add_argument("--quiet", action="store_true")
   args = parser.parse_args(argv)
 

@@ -1,4 +1,4 @@
-"""Training: state, the paper's optimizer, the pure data-parallel update, checkpoints."""
+"""Training: state, the paper's optimizer, the pure data-parallel update, in-loop rollouts on the driving world, checkpoints, the CLI."""
 
 from mfjax.train.optimizer import learning_rate_schedule, make_optimizer
 from mfjax.train.parallel import DATA_AXIS, data_mesh, maybe_initialize_distributed, parallel_update, replicate, shard_batch

@@ -34,8 +34,11 @@ def read_metrics(path: str) -> list[dict]:
   return [rows[step] for step in sorted(rows)]
 
 
+NOT_LOSSES = ("step", "samples_per_s", "frames_per_s", "grad_norm", "buffer_size", "reward")
+
+
 def plot_loss_curves(path: str, out_png: str) -> str:
-  """Plots every logged loss term of a metrics.jsonl file against the step (log scale)."""
+  """Plots the logged loss terms of a metrics.jsonl file (log scale) and, beside them, the throughput."""
   import matplotlib
 
   matplotlib.use("Agg")
@@ -44,14 +47,20 @@ def plot_loss_curves(path: str, out_png: str) -> str:
   rows = read_metrics(path)
   if not rows:
     raise ValueError(f"{path} holds no metrics")
-  names = sorted({k for row in rows for k in row if k not in ("step", "samples_per_s", "grad_norm")})
-  fig, ax = plt.subplots(figsize=(8, 5))
+  names = sorted({k for row in rows for k in row if k not in NOT_LOSSES})
+  fig, (ax, bx) = plt.subplots(1, 2, figsize=(13, 5), gridspec_kw={"width_ratios": [2, 1]})
   steps = [row["step"] for row in rows]
   for name in names:
-    ax.plot(steps, [row.get(name, np.nan) for row in rows], label=name, lw=2 if name == "total" else 1)
-  ax.set(xlabel="step", ylabel="loss (unweighted terms, weighted total)", yscale="log")
+    ax.plot(steps, [row.get(name, np.nan) for row in rows], label=name, lw=2.5 if name == "total" else 1)
+  ax.set(xlabel="step", ylabel="loss (unweighted terms, weighted total)", yscale="log", title="losses")
   ax.grid(alpha=0.3)
   ax.legend(fontsize=8, ncol=2)
+  for name in ("samples_per_s", "frames_per_s"):
+    if any(name in row for row in rows):
+      bx.plot(steps, [row.get(name, np.nan) for row in rows], label=name.replace("_per_s", "/s"))
+  bx.set(xlabel="step", ylabel="per second (wall)", title="throughput (first row includes compiles)")
+  bx.grid(alpha=0.3)
+  bx.legend(fontsize=8)
   fig.savefig(out_png, dpi=110, bbox_inches="tight")
   plt.close(fig)
   return out_png
