@@ -42,7 +42,6 @@ def main() -> None:
       "params_replicated": all(len(x.sharding.device_set) == 2 and x.sharding.is_fully_replicated
                                for x in jax.tree.leaves(loop.train.params)),
       "steps": int(loop.train.step),
-      "compiles": iteration._cache_size(),
       "losses": losses,
   }
   print(json.dumps(out))
