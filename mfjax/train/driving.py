@@ -41,7 +41,7 @@ from mfjax.sensors import SensorConfig, to_model_batch
 from mfjax.sensors.observe import LABEL_PREFIX, make_sensor_fn
 from mfjax.sim import create_env, get_world_config
 from mfjax.train.parallel import DATA_AXIS
-from mfjax.train.replay import replay_init
+from mfjax.train.replay import replay_add, replay_init
 from mfjax.train.rollout import LoopState, make_rollout, make_train_iteration
 from mfjax.train.state import TrainState
 
@@ -174,8 +174,6 @@ class DrivingWorld:
 
   def parallel_warmup(self, mesh: Mesh, abstract_loop: LoopState):
     """jit(shard_map(...)): records one iteration's frames into the buffers, no update."""
-    from mfjax.train.replay import replay_add
-
     rollout = make_rollout(self.env, self.frame_fn, self.policy_fn, self.rollout_config.frames_per_iteration,
                            self.rollout_config.action_repeat)
 
