@@ -19,6 +19,9 @@
   current params' waypoints through TransFuser's PID, `mfjax.control`) while
   the expert still labels every frame (DAgger); `rollout.action_noise` adds
   Gaussian noise to steer and throttle of whoever drives.
+* Storage: the replay ring holds frames at compact dtypes (uint8 images and
+  histograms, uint16 depth and heatmaps, uint8 class ids;
+  `mfjax.train.frame_store`) and the update reads them back as float32.
 * Data parallel: under `shard_map` each device holds its own envs, replay
   ring and policy states. Their global arrays carry a leading [devices]
   axis sharded over 'data' (`LoopState.env_state`, `.buffer`,
@@ -40,6 +43,7 @@ from mfjax.models import MaskFuser
 from mfjax.sensors import SensorConfig, to_model_batch
 from mfjax.sensors.observe import LABEL_PREFIX, make_sensor_fn
 from mfjax.sim import create_env, get_world_config
+from mfjax.train.frame_store import compact_frames, expand_frames
 from mfjax.train.parallel import DATA_AXIS
 from mfjax.train.replay import replay_add, replay_init
 from mfjax.train.rollout import LoopState, make_rollout, make_train_iteration
@@ -115,7 +119,8 @@ class DrivingWorld:
     capacity = _split_devices(rollout.replay_capacity, devices, "rollout.replay_capacity")
     key_env, key_beta = jax.random.split(rng)
     env_state = self.env.reset(jax.random.split(key_env, num))
-    example = jax.tree.map(lambda x: jnp.zeros(x.shape[1:], x.dtype), jax.eval_shape(self.frame_fn, env_state))
+    stored = jax.eval_shape(lambda s: compact_frames(self.frame_fn(s)), env_state)
+    example = jax.tree.map(lambda x: jnp.zeros(x.shape[1:], x.dtype), stored)
     buffer = replay_init(example, capacity)
     controller = jax.vmap(lambda _: init_controller(self.controller_config))(jnp.arange(num))
     policy = BehaviourState(learner_drives=jax.random.uniform(key_beta, (num,)) < rollout.dagger_beta,
@@ -126,7 +131,10 @@ class DrivingWorld:
     """Fresh envs, buffers and policies on every device of `mesh`, plus the replicated train state."""
     devices = mesh.devices.size
     keys = jax.random.split(jax.random.fold_in(jax.random.key(seed), 1), devices)
-    env_state, buffer, policy = jax.jit(jax.vmap(lambda k: self._init_device(k, devices)))(keys)
+    # Strong dtypes throughout: a weak-typed leaf (a Python-scalar fill in the world's reset) would come back
+    # strongly typed from the first iteration and make the second one compile again.
+    strong = lambda tree: jax.tree.map(lambda x: jax.lax.convert_element_type(x, x.dtype), tree)  # noqa: E731
+    env_state, buffer, policy = jax.jit(jax.vmap(lambda k: strong(self._init_device(k, devices))))(keys)
     loop = LoopState(train=train_state, env_state=env_state, buffer=buffer, policy_state=policy,
                      rng=jax.random.key_data(jax.random.fold_in(jax.random.key(seed), 2)))
     return jax.device_put(loop, self.loop_shardings(loop, mesh))
@@ -166,11 +174,9 @@ class DrivingWorld:
     rollout, train = self.rollout_config, self.config.train
     batch = _split_devices(train.batch_size, mesh.devices.size, "train.batch_size")
     iteration = make_train_iteration(self.env, self.frame_fn, self.policy_fn, update, rollout.frames_per_iteration,
-                                     rollout.updates_per_iteration, batch, rollout.action_repeat, axis_name=DATA_AXIS)
-    specs = self.loop_specs(abstract_loop)
-    mapped = jax.shard_map(self._local(iteration), mesh=mesh, in_specs=(specs,), out_specs=(specs, P()),
-                           check_vma=False)
-    return jax.jit(mapped, donate_argnums=0)
+                                     rollout.updates_per_iteration, batch, rollout.action_repeat, axis_name=DATA_AXIS,
+                                     store=compact_frames, load=expand_frames)
+    return self._jit_loop_fn(iteration, "train_iteration", mesh, abstract_loop)
 
   def parallel_warmup(self, mesh: Mesh, abstract_loop: LoopState):
     """jit(shard_map(...)): records one iteration's frames into the buffers, no update."""
@@ -182,10 +188,23 @@ class DrivingWorld:
       rng, key = jax.random.split(rng)
       key = jax.random.fold_in(key, jax.lax.axis_index(DATA_AXIS))
       env_state, policy, frames, _ = rollout(loop.train.params, loop.env_state, loop.policy_state, key)
-      buffer = replay_add(loop.buffer, frames)
+      buffer = replay_add(loop.buffer, compact_frames(frames))
       loop = loop.replace(env_state=env_state, policy_state=policy, buffer=buffer, rng=jax.random.key_data(rng))
       return loop, jax.lax.psum(buffer.size, DATA_AXIS)
 
+    return self._jit_loop_fn(warm, "warmup_iteration", mesh, abstract_loop)
+
+  def _jit_loop_fn(self, fn, name: str, mesh: Mesh, abstract_loop: LoopState):
+    """jit(shard_map(fn)) for fn(local loop) -> (loop, replicated out), compiled once per run.
+
+    The shardings are pinned on both sides: left to itself, jit returns some
+    [devices]-axis leaves with an equivalent but different sharding (P() for
+    P('data') on a 1-device mesh), and the next call compiles a second time.
+    """
     specs = self.loop_specs(abstract_loop)
-    mapped = jax.shard_map(self._local(warm), mesh=mesh, in_specs=(specs,), out_specs=(specs, P()), check_vma=False)
-    return jax.jit(mapped, donate_argnums=0)
+    mapped = jax.shard_map(self._local(fn), mesh=mesh, in_specs=(specs,), out_specs=(specs, P()), check_vma=False)
+    named = lambda loop: mapped(loop)  # noqa: E731
+    named.__name__ = named.__qualname__ = name  # what jax.log_compiles reports
+    shardings = self.loop_shardings(abstract_loop, mesh)
+    return jax.jit(named, in_shardings=(shardings,), out_shardings=(shardings, NamedSharding(mesh, P())),
+                   donate_argnums=0)

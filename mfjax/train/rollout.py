@@ -89,12 +89,15 @@ def make_train_iteration(
     batch_size: int,
     action_repeat: int = 1,
     axis_name: Optional[str] = None,
+    store: Callable[[Any], Any] = lambda frames: frames,
+    load: Callable[[Any], Any] = lambda stored: stored,
 ) -> Callable[[LoopState], tuple[LoopState, dict]]:
   """Returns iteration(loop_state) -> (loop_state, metrics); see the module docstring.
 
   `batch_size` is the per-device batch. Metrics are the means over the M
   updates, plus 'buffer_size' (frames, summed over devices) and the rollout's
-  mean 'reward' per frame.
+  mean 'reward' per frame. The ring holds `store(frames)` and the update
+  reads `load(sample)` (e.g. `mfjax.train.frame_store`'s compact dtypes).
   """
   rollout = make_rollout(env, frame_fn, policy_fn, frames_per_iteration, action_repeat)
 
@@ -105,12 +108,12 @@ def make_train_iteration(
       device = jax.lax.axis_index(axis_name)
       rollout_key, sample_key = jax.random.fold_in(rollout_key, device), jax.random.fold_in(sample_key, device)
     env_state, policy_state, frames, rewards = rollout(loop.train.params, loop.env_state, loop.policy_state, rollout_key)
-    buffer = replay_add(loop.buffer, frames)
+    buffer = replay_add(loop.buffer, store(frames))
 
     offset = 0 if axis_name is None else jax.lax.axis_index(axis_name) * batch_size
 
     def grad_step(train_state, key):
-      inputs, labels = replay_sample(buffer, key, batch_size)
+      inputs, labels = load(replay_sample(buffer, key, batch_size))
       ids = offset + jnp.arange(batch_size, dtype=jnp.int32)  # global sample ids (mask noise)
       return update(train_state, inputs, labels, ids)
 

@@ -1,5 +1,8 @@
 """Closed loop on the tiny world: a perfect route, exact collision penalties, and the route-ending infractions."""
 
+import logging
+
+import jax
 import jax.numpy as jnp
 import pytest
 
@@ -26,8 +29,13 @@ def _empty_roads_with_parked_car(state):
   return state.replace(pipeline_state=world.replace(vehicles=v, pedestrians=peds))
 
 
-def test_expert_drives_a_short_route_perfectly():
-  result = evaluate(ExpertAgent(), ONE_SHORT, 0.0, 1, WORLD)
+def test_expert_drives_a_short_route_perfectly(caplog):
+  with jax.log_compiles(), caplog.at_level(logging.WARNING):
+    result = evaluate(ExpertAgent(), ONE_SHORT, 0.0, 1, WORLD)
+    again = evaluate(ExpertAgent(), ONE_SHORT, 0.0, 1, WORLD)
+  compiled = [r.getMessage().split(" with ")[0] for r in caplog.records if r.getMessage().startswith("Compiling jit(")]
+  assert compiled.count("Compiling jit(_run)") == 1, compiled  # one compile for both evaluations
+  assert again["timing"]["compile_s"] == 0.0 and again["routes"] == result["routes"]  # and deterministic
   route = result["routes"][0]
   assert route["status"] == "completed"
   assert route["rc"] == 100.0 and route["penalty"] == 1.0 and route["ds"] == 100.0

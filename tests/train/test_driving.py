@@ -1,6 +1,7 @@
 """Training on the driving world in the loop: the CLI stages, exact resume, the behaviour policy, bad input."""
 
 import json
+import logging
 import os
 
 import jax
@@ -44,10 +45,17 @@ def test_pretrain_then_train_through_the_entry_points(tmp_path):
 
 
 @pytest.mark.slow
-def test_in_loop_run_killed_and_resumed_ends_where_an_uninterrupted_one_does(tmp_path):
-  """Resume restores the envs, the replay ring and the rollout rng, so later frames and updates match."""
+def test_in_loop_run_killed_and_resumed_ends_where_an_uninterrupted_one_does(tmp_path, caplog):
+  """Resume restores the envs, the replay ring and the rollout rng, so later frames and updates match.
+
+  The uninterrupted run (2 warm-up calls, 4 iterations) compiles its warm-up and its iteration once each.
+  """
   config = get_config("tiny")
-  full = run_training(config, "imitation", str(tmp_path / "full"), progress=False)
+  with jax.log_compiles(), caplog.at_level(logging.WARNING):
+    full = run_training(config, "imitation", str(tmp_path / "full"), progress=False)
+  compiled = [r.getMessage().split(" with ")[0] for r in caplog.records if r.getMessage().startswith("Compiling jit(")]
+  assert compiled.count("Compiling jit(warmup_iteration)") == 1, compiled
+  assert compiled.count("Compiling jit(train_iteration)") == 1, compiled
   run_training(config, "imitation", str(tmp_path / "split"), stop_at=2, progress=False)
   resumed = run_training(config, "imitation", str(tmp_path / "split"), resume=True, progress=False)
   assert int(resumed.step) == int(full.step) == 4

@@ -1,17 +1,18 @@
-"""Learning on the cpu preset, in the loop: the MAE reconstruction loss and the waypoint loss fall.
+"""Learning in the loop: the MAE reconstruction losses and the held-out waypoint error fall.
 
-The cpu preset's model at a batch of 4 on frames of the cpu driving world,
-rendered in the loop (4 envs, one frame each per update, a ring of 64).
+The tiny preset's model at a batch of 4 on frames of the tiny driving world,
+rendered in the loop (4 envs, one frame each per update, a ring of 64), 120
+pretraining then 120 imitation steps.
 
-Reconstruction: means of the first and last 10 logged training losses.
-Waypoints: the training loss is not comparable over time here, because the
-episodes start at rest (near-zero waypoints) and speed up, so the frames get
-harder as the run goes on. The waypoint L1 is measured instead on a fixed
-set of held-out frames (other envs, spread over the same span of episode
-time as training saw), with the parameters imitation starts from and ends with.
-Measured when this test was written: 2.14 m -> 1.51 m (ratio 0.707). A first
-threshold of 0.7 was set before that run; 0.85 is what the test asserts now,
-so it catches a model that stops learning, not the exact rate.
+Reconstruction: means of the first and last 10 logged training losses must
+fall below 0.7x. Waypoints: the training loss is not comparable over time
+here, because the episodes start at rest (near-zero waypoints) and speed up,
+so the frames get harder as the run goes on. The waypoint L1 is measured
+instead on a fixed set of held-out frames (other envs, spread over the same
+span of episode time as training saw), with the parameters imitation starts
+from and ends with; it must fall below 0.85x. Both thresholds were chosen
+for the cpu preset (0.85 after one measured run there: 2.14 m -> 1.51 m) and
+kept unchanged when the test moved to the tiny preset, before its first run.
 """
 
 import jax
@@ -48,8 +49,8 @@ def _held_out_frames(config, seed=123):
 
 
 @pytest.mark.slow
-def test_cpu_preset_reconstruction_and_waypoint_losses_fall(tmp_path):
-  config = get_config("cpu", overrides=SMALL_LOOP)
+def test_reconstruction_and_held_out_waypoint_losses_fall(tmp_path):
+  config = get_config("tiny", overrides=SMALL_LOOP)
   run_training(config, "pretrain", str(tmp_path / "pre"), progress=False)
   rows = read_metrics(str(tmp_path / "pre" / "metrics.jsonl"))
   for key in ("reconstruction_image", "reconstruction_lidar"):
@@ -61,4 +62,5 @@ def test_cpu_preset_reconstruction_and_waypoint_losses_fall(tmp_path):
   model = MaskFuser(config)
   l1 = jax.jit(lambda p: jnp.mean(jnp.abs(model.apply(p, inputs)[0].waypoints - labels.waypoints)))
   start, end = float(l1(load_run(str(tmp_path / "pre"))[1])), float(l1(load_run(str(tmp_path / "imi"))[1]))
+  print(f"held-out waypoint L1: {start:.3f} m -> {end:.3f} m (ratio {end / start:.3f})")
   assert end < 0.85 * start, ("held-out waypoint L1 (m)", start, end)

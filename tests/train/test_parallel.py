@@ -11,8 +11,8 @@ import pytest
 
 @pytest.mark.slow
 @pytest.mark.parametrize("stage", ["pretrain"])
-def test_one_and_two_devices_agree(stage):
-  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+def test_one_and_two_devices_agree(stage, subprocess_env):
+  env = subprocess_env("--xla_force_host_platform_device_count=2")
   script = os.path.join(os.path.dirname(__file__), "parallel_check.py")
   result = subprocess.run([sys.executable, script, stage, "2"], capture_output=True, text=True, env=env, timeout=1200)
   assert result.returncode == 0, result.stderr[-3000:]
@@ -26,8 +26,8 @@ def test_one_and_two_devices_agree(stage):
 
 
 @pytest.mark.slow
-def test_in_loop_training_shards_envs_and_replay_over_two_devices():
-  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+def test_in_loop_training_shards_envs_and_replay_over_two_devices(subprocess_env):
+  env = subprocess_env("--xla_force_host_platform_device_count=2")
   script = os.path.join(os.path.dirname(__file__), "rollout_parallel_check.py")
   result = subprocess.run([sys.executable, script], capture_output=True, text=True, env=env, timeout=1200)
   assert result.returncode == 0, result.stderr[-3000:]
