@@ -27,22 +27,45 @@ def test_model_demo_rejects_a_bad_override(tmp_path, capsys):
   assert not os.listdir(tmp_path)  # nothing written before the config is known to be good
 
 
-@pytest.mark.parametrize(
-    "module",
-    [
-        "experiments.model_demo",
-        "experiments.bench_model",
-        "experiments.bench_env",
-        "experiments.bench_sensors",
-        "experiments.render_sensors",
-        "experiments.pretrain",
-        "experiments.train",
-        "experiments.record_dataset",
-        "experiments.bench_train",
-        "mfjax.sim.evaluate",
-        "mfjax.sim.render",
-    ],
-)
-def test_help(module):
-  result = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=120)
-  assert result.returncode == 0 and "usage" in result.stdout
+HELP_MODULES = [
+    "experiments.model_demo",
+    "experiments.bench_model",
+    "experiments.bench_env",
+    "experiments.bench_sensors",
+    "experiments.render_sensors",
+    "experiments.pretrain",
+    "experiments.train",
+    "experiments.record_dataset",
+    "experiments.bench_train",
+    "mfjax.sim.evaluate",
+    "mfjax.sim.render",
+]
+
+# `python -m NAME --help` for every NAME in one interpreter: runpy runs each module as __main__.
+_HELP_SCRIPT = """
+import contextlib, io, json, runpy, sys
+out = {}
+for name in sys.argv[1:]:
+  buffer, code = io.StringIO(), None
+  sys.argv = [name, "--help"]
+  with contextlib.redirect_stdout(buffer):
+    try:
+      runpy.run_module(name, run_name="__main__", alter_sys=True)
+    except SystemExit as exit:
+      code = exit.code
+  out[name] = {"code": code, "stdout": buffer.getvalue()}
+print(json.dumps(out))
+"""
+
+
+@pytest.fixture(scope="module")
+def help_outputs():
+  result = subprocess.run([sys.executable, "-c", _HELP_SCRIPT, *HELP_MODULES], capture_output=True, text=True,
+                          timeout=600)
+  assert result.returncode == 0, result.stderr[-3000:]
+  return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize("module", HELP_MODULES)
+def test_help(module, help_outputs):
+  assert help_outputs[module]["code"] == 0 and "usage" in help_outputs[module]["stdout"], help_outputs[module]

@@ -82,7 +82,10 @@ class DrivingWorld:
     """(SensorInput, Labels) of the batched envs' current states."""
     obs, labels = jax.vmap(lambda world: self.sensor_fn(world, self.towns))(env_state.pipeline_state)
     info = {"expert_waypoints": env_state.info["expert_waypoints"], **{LABEL_PREFIX + k: v for k, v in labels.items()}}
-    return to_model_batch(obs, info, self.config)
+    inputs, labels = to_model_batch(obs, info, self.config)
+    if self.config.lidar.encoder != "pillars":  # only the pillar encoder reads raw points: keep them out of the ring
+      inputs = inputs.replace(lidar_points=None, lidar_valid=None)
+    return inputs, labels
 
   def policy_fn(self, params, env_state, frames, state: BehaviourState, rng: jax.Array):
     """Actions [N, 3] (steer, throttle, brake) of the behaviour policy, and its new state."""

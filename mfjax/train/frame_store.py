@@ -16,7 +16,8 @@ Per field (one frame; the same with any leading axes):
   center_mask      float32 {0, 1}  -> uint8
   target_point, lidar_points, waypoints, box_regression: unchanged (metric values).
 
-At the cpu preset this stores a frame in 103 KB instead of 456 KB. Values
+At the cpu preset this stores a frame in 120 KB instead of 467 KB (without raw points, which
+`DrivingWorld` keeps only for the pillar encoder). Values
 outside [0, 1] are clipped: the sensors and label encoders never produce them.
 """
 

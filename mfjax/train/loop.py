@@ -160,7 +160,7 @@ def run_training(
   checkpointer = Checkpointer(run_dir, config, resume=resume)
   model = MaskFuser(config)
   optimizer = make_optimizer(config.optimizer, train.steps)
-  state = jax.jit(lambda x: create_train_state(model, optimizer, x, train.seed))(example)
+  state = create_train_state(model, optimizer, example, train.seed)
   if init_from is not None:
     state = state.replace(params=restore_params(init_from, state))
     state = state.replace(opt_state=optimizer.init(state.params))

@@ -29,12 +29,17 @@ def create_train_state(model: MaskFuser, optimizer: optax.GradientTransformation
   imitation run can start from a pretraining checkpoint unchanged. CNN late
   fusion (the TransFuser baseline) has no tokens to mask and no decoder.
   """
-  init_key, mask_key, run_key = jax.random.split(jax.random.key(seed), 3)
   masked = model.config.model.late_fusion != "cnn"
-  params = model.init({"params": init_key, "masking": mask_key}, inputs, 0.5 if masked else 0.0, masked)
-  return TrainState(
-      params=params,
-      opt_state=optimizer.init(params),
-      step=jax.numpy.zeros((), jax.numpy.int32),
-      rng=jax.random.key_data(run_key),
-  )
+
+  @jax.jit  # one compiled program: run op by op, Flax's init dispatches (and compiles) thousands of small ops
+  def init(inputs: SensorInput, key: jax.Array) -> TrainState:
+    init_key, mask_key, run_key = jax.random.split(key, 3)
+    params = model.init({"params": init_key, "masking": mask_key}, inputs, 0.5 if masked else 0.0, masked)
+    return TrainState(
+        params=params,
+        opt_state=optimizer.init(params),
+        step=jax.numpy.zeros((), jax.numpy.int32),
+        rng=jax.random.key_data(run_key),
+    )
+
+  return init(inputs, jax.random.key(seed))
