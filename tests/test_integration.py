@@ -20,8 +20,8 @@ def test_env_frames_feed_the_model():
   state = step(state, state.info["expert_action"])
   inputs, labels = to_model_batch(state.obs, state.info, config)
   model = MaskFuser(config)
-  params = model.init(jax.random.key(1), inputs)
-  predictions, _ = model.apply(params, inputs)
+  params = jax.jit(model.init)(jax.random.key(1), inputs)
+  predictions, _ = jax.jit(model.apply)(params, inputs)
   assert predictions.waypoints.shape == labels.waypoints.shape == (2, 4, 2)
   assert predictions.depth.shape == labels.depth.shape
   assert float(labels.depth.max()) <= 1.0 and np.all(np.isfinite(np.asarray(inputs.image)))

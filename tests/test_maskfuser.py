@@ -74,9 +74,10 @@ def test_every_variant_runs_and_is_finite(variant, tiny_batch):
 def test_driving_mode_is_deterministic_and_needs_no_rng(tiny_config, tiny_batch):
   model = MaskFuser(tiny_config)
   inputs, _ = tiny_batch
-  params = model.init(jax.random.key(0), inputs)
-  a, aux = model.apply(params, inputs)
-  b, _ = model.apply(params, inputs)
+  params = jax.jit(model.init)(jax.random.key(0), inputs)
+  apply = jax.jit(model.apply)
+  a, aux = apply(params, inputs)
+  b, _ = apply(params, inputs)
   np.testing.assert_array_equal(a.waypoints, b.waypoints)
   assert float(aux["mask"].sum()) == 0.0
   assert a.reconstruction_image is None
@@ -86,8 +87,8 @@ def test_pillar_encoder_variant(tiny_config):
   config = get_config("tiny", overrides=["lidar.encoder=pillars"])
   inputs = random_sensor_input(jax.random.key(0), config, 2)
   model = MaskFuser(config)
-  params = model.init(jax.random.key(1), inputs)
-  pred, _ = model.apply(params, inputs)
+  params = jax.jit(model.init)(jax.random.key(1), inputs)
+  pred, _ = jax.jit(model.apply)(params, inputs)
   assert np.all(np.isfinite(pred.waypoints))
   assert "pillars" in params["params"]["lidar_encoder"]
 
@@ -149,7 +150,7 @@ def test_every_loss_term_falls_when_overfitting_one_batch(tiny_config, tiny_batc
   model = MaskFuser(tiny_config)
   inputs, labels = tiny_batch
   rngs = {"params": jax.random.key(0), "masking": jax.random.key(1)}
-  params = model.init(rngs, inputs, 0.5, True)
+  params = jax.jit(lambda r: model.init(r, inputs, 0.5, True))(rngs)
   optimizer = optax.adam(3e-3)
   mask_rng = jax.random.key(3)
 
@@ -179,7 +180,7 @@ def test_bfloat16_compute_keeps_float32_params(tiny_batch):
   config = get_config("tiny", overrides=["model.dtype=bfloat16"])
   model = MaskFuser(config)
   inputs, _ = tiny_batch
-  params = model.init(jax.random.key(0), inputs)
+  params = jax.jit(model.init)(jax.random.key(0), inputs)
   assert {leaf.dtype for leaf in jax.tree.leaves(params)} == {jnp.dtype(jnp.float32)}
   pred, aux = jax.jit(model.apply)(params, inputs)
   assert aux["encoded"].dtype == jnp.bfloat16

@@ -104,7 +104,7 @@ def test_behaviour_policy_expert_dagger_and_noise():
   key = jax.random.key(3)
 
   actions, _ = jax.jit(world.policy_fn)(state.params, env_state, frames, policy_state, key)
-  waypoints = model.apply(state.params, inputs)[0].waypoints
+  waypoints = jax.jit(model.apply)(state.params, inputs)[0].waypoints
   controller = ControllerConfig()
   expected = jax.vmap(lambda w, v: jnp.stack(pid_control(w, v, init_controller(controller), controller)[:3]))(
       waypoints, env_state.pipeline_state.ego.speed)

@@ -28,9 +28,10 @@ def test_a_saved_run_exports_to_a_driving_model_with_the_same_waypoints(tmp_path
   export_driving_model(str(run), str(tmp_path / "model"))
   exported_config, exported, meta = load_driving_model(str(tmp_path / "model"))
   assert exported_config == config and meta["step"] == 3 and meta["parameters"] > 0
-  expected = model.apply(state.params, inputs)[0].waypoints
+  waypoints = jax.jit(lambda p: model.apply(p, inputs)[0].waypoints)
+  expected = waypoints(state.params)
   for p in (params, exported, load_model(str(tmp_path / "model"))[1], load_model(str(run))[1]):
-    np.testing.assert_array_equal(model.apply(p, inputs)[0].waypoints, expected)
+    np.testing.assert_array_equal(waypoints(p), expected)
 
   with pytest.raises(FileExistsError):
     export_driving_model(str(run), str(tmp_path / "model"))
@@ -52,5 +53,5 @@ def test_the_embedded_model_loads_when_shipped():
     pytest.skip("no embedded model in this checkout")
   config, params, meta = load_driving_model(EMBEDDED_MODEL)
   inputs = random_batch(jax.random.key(0), config, 1)[0]
-  waypoints = MaskFuser(config).apply(params, inputs)[0].waypoints
+  waypoints = jax.jit(MaskFuser(config).apply)(params, inputs)[0].waypoints
   assert waypoints.shape == (1, config.model.num_waypoints, 2) and np.all(np.isfinite(np.asarray(waypoints)))
