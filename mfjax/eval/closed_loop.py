@@ -28,7 +28,9 @@ rc, penalty, ds (`metrics.route_score`, with RC snapped to 100 within 10 m
 of the counted end), infractions {collisions_pedestrian, collisions_vehicle,
 collisions_layout, red_light, stop_infraction (always 0: the world has no stop
 signs), route_dev, vehicle_blocked, route_timeout}, outside_pct (% of the
-driven distance outside the route lanes), status (completed / deviated /
+route passed outside the driving lanes or in a wrong lane, the leaderboard's
+`OutsideRouteLanesTest` percentage), outside_m and route_passed_m (its two
+metre counts), status (completed / deviated /
 blocked / timed_out, or running if the loop was cut short), end_time_s,
 driven_km (odometer) and completed_km (RC / 100 * counted length).
 Per mask ratio (`summary[str(ratio)]`): `metrics.aggregate` over the repeats.
@@ -57,7 +59,7 @@ from mfjax.eval import metrics as metrics_lib
 from mfjax.eval.sensing import make_route_sensor_fn
 from mfjax.eval.suites import Suite
 from mfjax.sensors.observe import SensorConfig
-from mfjax.sim import infractions as inf_lib
+from mfjax.sim import infractions as inf_lib, outside_lanes
 from mfjax.sim.config import WorldConfig, get_world_config
 from mfjax.sim.env import DrivingEnv
 
@@ -213,7 +215,7 @@ def route_results(suite: Suite, batch: Sequence[Episode], world_state) -> list[d
       "route_dev": (status == inf_lib.DEVIATED).astype(int), "vehicle_blocked": (status == inf_lib.BLOCKED).astype(int),
       "route_timeout": (status == inf_lib.TIMED_OUT).astype(int),
   }
-  outside_pct = 100.0 * inf.outside_m / np.maximum(inf.driven_m, 1e-6)
+  outside_pct = outside_lanes.outside_pct(inf.lanes.wrong_m.astype(np.float64), inf.lanes.passed_m.astype(np.float64))
   score = metrics_lib.route_score(w.progress.completion.astype(np.float64), counts, outside_pct,
                                   lengths - w.progress.progress_m)
   results = []
@@ -225,7 +227,8 @@ def route_results(suite: Suite, batch: Sequence[Episode], world_state) -> list[d
         "mask_ratio": ep.mask_ratio, "repeat": ep.repeat, "length_m": float(lengths[b]),
         "full_length_m": ep.spec.full_length_m, "rc": rc, "penalty": float(score["penalty"][b]),
         "ds": float(score["ds"][b]), "infractions": {name: int(v[b]) for name, v in counts.items()},
-        "outside_pct": float(outside_pct[b]), "status": STATUS_NAMES[int(status[b])],
+        "outside_pct": float(outside_pct[b]), "outside_m": float(inf.lanes.wrong_m[b]),
+        "route_passed_m": float(inf.lanes.passed_m[b]), "status": STATUS_NAMES[int(status[b])],
         "end_time_s": float(inf.end_time[b]) if status[b] != inf_lib.RUNNING else float(w.time[b]),
         "driven_km": float(inf.driven_m[b]) / 1000.0, "completed_km": rc / 100.0 * float(lengths[b]) / 1000.0,
     })

@@ -13,8 +13,10 @@
   indexes the stacked towns with `world.town`.
 * `state.metrics` (keys fixed at reset, `METRIC_KEYS`, float32 scalars): the
   step's infraction events (collision_vehicle / _pedestrian / _static,
-  red_light: counts registered this step; outside_lanes_m, driven_m,
-  progress_m: metres this step; route_deviation, blocked, timeout,
+  red_light: counts registered this step; outside_lanes_m (route metres
+  passed outside the lanes or in a wrong lane), route_passed_m (route metres
+  passed, as the leaderboard's outside-lanes test counts them), driven_m
+  (odometer), progress_m: metres this step; route_deviation, blocked, timeout,
   completed: 1 on the step the route ends so), plus route_completion
   (percent, current) and speed (m/s).
 * `state.info` (`INFO_KEYS`): the expert's action [3] and waypoints [4, 2]
@@ -41,7 +43,7 @@ from mfjax.sim.town import Town
 from mfjax.sim.world import WorldState
 
 METRIC_KEYS = ("collision_vehicle", "collision_pedestrian", "collision_static", "red_light", "outside_lanes_m",
-               "driven_m", "progress_m", "route_deviation", "blocked", "timeout", "completed", "route_completion", "speed")
+               "route_passed_m", "driven_m", "progress_m", "route_deviation", "blocked", "timeout", "completed", "route_completion", "speed")
 INFO_KEYS = ("expert_action", "expert_waypoints", "target_point", "command", "scenario_rng")
 
 ObservationFn = Callable[[WorldState, Town], dict]

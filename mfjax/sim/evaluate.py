@@ -5,8 +5,10 @@
 runs the expert on the `routes` longest routes of every evaluation town, all
 routes in parallel (vmap) inside jitted `lax.scan` chunks, with the preset's
 full (dense) traffic, until every route has ended. Per route it reports the
-route completion RC (%), the infraction counts, the percentage driven
-outside the route lanes and how the route ended, plus the driving score
+route completion RC (%), the infraction counts (detected as the leaderboard
+1.0 criteria do, `infractions.py`), the percentage of the route passed
+outside the driving lanes or in a wrong lane and how the route ended, plus
+the driving score
 DS = RC * penalty with the leaderboard 1.0 penalties (REFERENCE.md):
 pedestrian 0.5, vehicle 0.6, static 0.65, red light 0.7 per event, times
 (1 - outside%/100).
@@ -22,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mfjax.sim.config import get_world_config
+from mfjax.sim import outside_lanes
 from mfjax.sim.env import DrivingEnv
 
 STATUS_NAMES = {0: "running", 1: "completed", 2: "deviated", 3: "blocked", 4: "timed_out"}
@@ -73,7 +76,7 @@ def evaluate_expert(preset: str = "paper", routes: int = 6, seed: int = 0, chunk
         "town": int(t), "route": int(r), "length_m": float(lengths[i]), "route_completion": float(completion[i]),
         "collisions_vehicle": int(inf.collisions_vehicle[i]), "collisions_pedestrian": int(inf.collisions_pedestrian[i]),
         "collisions_static": int(inf.collisions_static[i]), "red_lights": int(inf.red_lights[i]),
-        "outside_pct": float(100.0 * inf.outside_m[i] / max(inf.driven_m[i], 1e-6)),
+        "outside_pct": float(outside_lanes.outside_pct(float(inf.lanes.wrong_m[i]), float(inf.lanes.passed_m[i]))),
         "status": STATUS_NAMES[int(inf.status[i])], "time_s": float(inf.end_time[i]),
     }
     result["collision_free"] = result["collisions_vehicle"] + result["collisions_pedestrian"] + result["collisions_static"] == 0

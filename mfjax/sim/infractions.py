@@ -1,21 +1,28 @@
-"""Per-step infraction checks, as the CARLA leaderboard 1.0 defines them (REFERENCE.md).
+"""Per-step infraction checks, as the CARLA leaderboard 1.0 detects them.
 
-  * Collisions: the ego's oriented box overlaps a vehicle's, a pedestrian's
-    or a static obstacle's box (separating-axis test). A collision with an
-    actor is registered when the boxes overlap and the last registered
-    collision with that actor is at least `collision_repeat_s` old (the
-    leaderboard's repeat rule); static layout counts as one actor.
-  * Red light: the ego's tail point, p_tail = c - 0.8 (l / 2) u (c box
-    centre, u heading; the leaderboard tests a segment at the car's tail),
-    crosses a stop line while its light is red: its signed distance along
-    the light's driving direction goes from < 0 to >= 0 within the line's
-    half width (+ 0.25 m).
-  * Outside route lanes: the step's driven distance counts as outside when
-    the rear axle's lateral offset from the route leaves the route lanes'
-    band (same-direction neighbour lanes are inside; opposite lanes and
-    off-road are outside).
-  * Route deviation: farther than `deviation_m` from the route ends it.
-  * Blocked: `blocked_s` s below `blocked_speed` end it.
+Each rule follows one criterion of scenario_runner, branch leaderboard-1.0,
+`srunner/scenariomanager/scenarioatomics/atomic_criteria.py`, and is
+evaluated after every step at the ego's box centre c (CARLA's actor
+location), u its heading, l its length:
+
+  * Collisions (`CollisionTest`, `collisions.py`): the ego's oriented box
+    overlaps a vehicle's or a pedestrian's box, or the ego was stopped by a
+    static obstacle; the repeat rule (last actor id for 5 s, 3 m / 5 m
+    remembered locations) decides which contacts register.
+  * Red light (`RunningRedLightTest`): the tail segment from
+    c - 0.8 (l / 2) u to c - (l / 2 + 1 m) u intersects a stop line
+    (its centre +- 0.4 lane widths across the lane) of a light that is red
+    (not yellow), within 15 m of c, whose lane direction has a positive dot
+    product with u; the light last registered is not counted again.
+  * Outside route lanes (`OutsideRouteLanesTest`, `outside_lanes.py`): route
+    metres passed while outside the driving lanes or in a wrong lane.
+  * Route deviation (`InRouteTest`): the closest of the 6 dense route points
+    from the current one on (point distance from c, ties to the later one);
+    the route ends when that distance is >= `deviation_m` (30 m), or when the
+    route metres passed while not in the "safe" band (the last distance
+    below 30 m was >= deviation_m / 2 = 15 m) exceed 30 % of the route.
+  * Blocked (`ActorSpeedAboveThresholdTest`): `blocked_s` s below
+    `blocked_speed` end the route.
   * Timeout: time > timeout_s_per_m * length + timeout_base_s ends it.
   * Route completion RC = 100 s_progress / length, set to 100 when above
     `completion_snap` and within `completion_snap_m` of the end; reaching it
@@ -28,122 +35,181 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from mfjax.sim import geometry, lights as lights_lib
+from mfjax.sim import collisions as collisions_lib, lights as lights_lib, outside_lanes as lanes_lib
+from mfjax.sim.collisions import NEAR_STATIC, NEVER, static_overlaps  # noqa: F401  (re-exported)
 from mfjax.sim.config import WorldConfig
 from mfjax.sim.town import Town
 
-NEAR_STATIC = 16  # static boxes checked per step (the nearest by centre distance minus radius)
-NEVER = -1e9  # s, "no collision registered yet"
-
 RUNNING, COMPLETED, DEVIATED, BLOCKED, TIMED_OUT = 0, 1, 2, 3, 4
+
+RED_LIGHT_DISTANCE_M = 15.0  # RunningRedLightTest.DISTANCE_LIGHT: lights farther than this from c are skipped
+STOP_LINE_HALF_LANES = 0.4  # the stop line spans +- this many lane widths around the lane centre
+TAIL_CLOSE_HALF_LENGTHS = 0.8  # the tail segment starts this many half-lengths behind c ...
+TAIL_FAR_EXTRA_M = 1.0  # ... and ends one half-length plus this behind c
+IN_ROUTE_WINDOW = 5  # InRouteTest.WINDOWS_SIZE: points checked after the current one
+MAX_ROUTE_PERCENTAGE = 30.0  # InRouteTest: % of the route passed off the safe band that ends it
+
+
+@flax.struct.dataclass
+class InRouteState:
+  """`InRouteTest`'s state: the closest route point so far and the metres passed off the safe band."""
+
+  index: jax.Array  # [] int32 dense route point
+  distance: jax.Array  # [] m from the box centre to that point
+  off_route_m: jax.Array  # [] m of route passed while not in the safe band
+  in_safe_route: jax.Array  # [] bool, the last distance below deviation_m was below deviation_m / 2
 
 
 @flax.struct.dataclass
 class InfractionState:
-  """Bookkeeping for the repeat rule and the accumulated counts of one route."""
+  """The leaderboard criteria's state and the accumulated counts of one route."""
 
-  last_vehicle_hit: jax.Array  # [N] s, time of the last registered collision per vehicle
-  last_pedestrian_hit: jax.Array  # [M] s
-  last_static_hit: jax.Array  # [] s
+  collision_memory: collisions_lib.CollisionMemory
+  lanes: lanes_lib.OutsideLanesState
+  in_route: InRouteState
+  last_red_light: jax.Array  # [] int32 light index last registered (-1 none)
   stopped_s: jax.Array  # [] s continuously below blocked_speed
-  driven_m: jax.Array  # [] m driven so far
-  outside_m: jax.Array  # [] m driven outside the route lanes
+  driven_m: jax.Array  # [] m driven so far (odometer, for reporting only)
   collisions_vehicle: jax.Array  # [] int32 registered so far
   collisions_pedestrian: jax.Array  # [] int32
-  collisions_static: jax.Array  # [] int32
+  collisions_static: jax.Array  # [] int32 (layout)
   red_lights: jax.Array  # [] int32
   status: jax.Array  # [] int32: RUNNING, COMPLETED, DEVIATED, BLOCKED, TIMED_OUT
   end_time: jax.Array  # [] s at which the route ended (0 while running)
 
+  @property
+  def outside_pct(self) -> jax.Array:
+    """[...] % of the route passed outside the lanes or in a wrong lane (`OutsideRouteLanesTest`)."""
+    return lanes_lib.outside_pct(self.lanes.wrong_m, self.lanes.passed_m)
 
-def initial_infractions(num_vehicles: int, num_pedestrians: int) -> InfractionState:
-  zero, izero = jnp.zeros(()), jnp.zeros((), jnp.int32)
+
+def initial_infractions(start_lane: lanes_lib.NearestLane, start_distance: jax.Array) -> InfractionState:
+  """The state at a route's start: `start_lane` nearest to the ego's box centre, `start_distance` [] m to route point 0."""
+  zero, izero = jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32)
+  in_route = InRouteState(index=izero, distance=jnp.asarray(start_distance, jnp.float32), off_route_m=zero,
+                          in_safe_route=jnp.ones((), bool))
   return InfractionState(
-      last_vehicle_hit=jnp.full(num_vehicles, NEVER), last_pedestrian_hit=jnp.full(num_pedestrians, NEVER),
-      last_static_hit=jnp.asarray(NEVER), stopped_s=zero, driven_m=zero, outside_m=zero,
-      collisions_vehicle=izero, collisions_pedestrian=izero, collisions_static=izero, red_lights=izero, status=izero, end_time=zero)
+      collision_memory=collisions_lib.initial_memory(), lanes=lanes_lib.initial_outside_lanes(start_lane),
+      in_route=in_route, last_red_light=jnp.asarray(-1, jnp.int32), stopped_s=zero, driven_m=zero,
+      collisions_vehicle=izero, collisions_pedestrian=izero, collisions_static=izero, red_lights=izero, status=izero,
+      end_time=zero)
 
 
-def static_overlaps(towns: Town, k: jax.Array, center: jax.Array, yaw: jax.Array, half: jax.Array) -> jax.Array:
-  """Whether a box (center [2], yaw [], half [2]) overlaps any static obstacle of town k: [] bool."""
-  statics = towns.statics
-  reach = jnp.linalg.norm(statics.center[k] - center[None], axis=-1) - jnp.linalg.norm(statics.half_extent[k], axis=-1)
-  reach = jnp.where(statics.valid[k], reach, jnp.inf)
-  count = min(NEAR_STATIC, reach.shape[0])
-  _, near = jax.lax.top_k(-reach, count)
-  hit = geometry.boxes_overlap(center, yaw, half, statics.center[k, near], statics.yaw[k, near], statics.half_extent[k, near])
-  return jnp.any(hit & statics.valid[k, near])
+def tail_segment(center: jax.Array, yaw: jax.Array, config: WorldConfig) -> tuple[jax.Array, jax.Array]:
+  """([2], [2]) m: the close and far ends of the segment whose stop-line crossing is red-light running."""
+  half_length = 0.5 * config.ego.length_m
+  forward = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
+  return (center - TAIL_CLOSE_HALF_LENGTHS * half_length * forward,
+          center - (half_length + TAIL_FAR_EXTRA_M) * forward)
 
 
-def register(overlap: jax.Array, last_hit: jax.Array, time: jax.Array, repeat_s: float):
-  """Repeat rule: (registered [same shape] bool, updated last-hit times)."""
-  registered = overlap & (time - last_hit >= repeat_s)
-  return registered, jnp.where(registered, time, last_hit)
+def red_lights_crossed(towns: Town, k: jax.Array, clock: jax.Array, center: jax.Array, yaw: jax.Array,
+                       config: WorldConfig) -> jax.Array:
+  """[G] bool: the tail segment intersects the stop line of each light that is red and affects the ego.
 
-
-def tail_point(center: jax.Array, yaw: jax.Array, config: WorldConfig) -> jax.Array:
-  """[2] m, the point whose stop-line crossing defines red-light running."""
-  return center - 0.8 * 0.5 * config.ego.length_m * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
-
-
-def crossed_red_light(towns: Town, k: jax.Array, clock: jax.Array, tail_before: jax.Array, tail_after: jax.Array,
-                      config: WorldConfig) -> jax.Array:
-  """[] bool: the tail point went across the stop line of a red light this step."""
+  A light's stop line is centred at its `position`, across its `direction`,
+  +- 0.4 lane widths long. Touching counts (a closed-segment intersection).
+  """
   lights = towns.lights
+  close, far = tail_segment(center, yaw, config)
   direction = jnp.stack([jnp.cos(lights.direction[k]), jnp.sin(lights.direction[k])], -1)  # [G, 2]
   normal = jnp.stack([-direction[:, 1], direction[:, 0]], -1)
-  before = jnp.sum((tail_before[None] - lights.position[k]) * direction, -1)  # [G]
-  after = jnp.sum((tail_after[None] - lights.position[k]) * direction, -1)
-  lateral = jnp.abs(jnp.sum((tail_after[None] - lights.position[k]) * normal, -1))
+  along_close = jnp.sum((close[None] - lights.position[k]) * direction, -1)  # [G] m
+  along_far = jnp.sum((far[None] - lights.position[k]) * direction, -1)
+  straddles = (jnp.minimum(along_close, along_far) <= 0) & (jnp.maximum(along_close, along_far) >= 0)
+  t = along_close / jnp.where(along_close == along_far, 1.0, along_close - along_far)  # where the segment meets the line
+  crossing = close[None] + t[:, None] * (far - close)[None]
+  lateral = jnp.abs(jnp.sum((crossing - lights.position[k]) * normal, -1))
+  on_line = straddles & (along_close != along_far) & (lateral <= STOP_LINE_HALF_LANES * config.lane_width_m)
+  forward = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
+  same_way = jnp.sum(direction * forward[None], -1) > 0
+  near = jnp.linalg.norm(lights.position[k] - center[None], axis=-1) <= RED_LIGHT_DISTANCE_M
   red = lights_lib.light_state(towns, k, clock, config) == lights_lib.RED
-  crossed = (before < 0) & (after >= 0) & (lateral <= lights.half_width[k] + 0.25)
-  return jnp.any(crossed & red & lights.valid[k])
+  return on_line & same_way & near & red & lights.valid[k]
+
+
+def register_red_lights(crossed: jax.Array, last_red_light: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """(count [] int32, new last light [] int32): crossings of lights other than the last registered one."""
+  new = crossed & (jnp.arange(crossed.shape[0]) != last_red_light)
+  last = jnp.where(jnp.any(new), crossed.shape[0] - 1 - jnp.argmax(new[::-1]), last_red_light)
+  return jnp.sum(new).astype(jnp.int32), last.astype(jnp.int32)
+
+
+def update_in_route(state: InRouteState, towns: Town, k: jax.Array, r: jax.Array, center: jax.Array,
+                    route_length: jax.Array, config: WorldConfig) -> tuple[InRouteState, jax.Array]:
+  """One step of `InRouteTest`; returns (state, deviated [] bool).
+
+  `route_length` [] m is the counted length (the 30 % share is of it); the
+  arc length of point i is min(i route_spacing_m, length).
+  """
+  n = towns.routes.num_points[k, r]
+  window = jnp.clip(state.index + jnp.arange(IN_ROUTE_WINDOW + 1), 0, n - 1)  # [6]
+  distance = jnp.linalg.norm(towns.routes.points[k, r, window] - center[None], axis=-1)
+  last = IN_ROUTE_WINDOW - jnp.argmin(distance[::-1])  # ties go to the later point
+  closest, shortest = window[last], distance[last]
+  max_m = config.infractions.deviation_m
+  off_route = shortest >= max_m
+  in_safe = jnp.where(off_route, state.in_safe_route, shortest < 0.5 * max_m)
+  spacing = config.route_spacing_m
+  gained = jnp.minimum(closest * spacing, route_length) - jnp.minimum(state.index * spacing, route_length)
+  add = (closest != state.index) & ~in_safe
+  off_route_m = state.off_route_m + jnp.where(add, gained, 0.0)
+  off_route = off_route | (add & (100.0 * off_route_m / jnp.maximum(route_length, 1e-6) > MAX_ROUTE_PERCENTAGE))
+  new = InRouteState(index=closest.astype(jnp.int32), distance=shortest, off_route_m=off_route_m, in_safe_route=in_safe)
+  return new, off_route
 
 
 def route_completion(progress_m: jax.Array, length: jax.Array, config: WorldConfig) -> jax.Array:
-  """RC in percent, snapped to 100 near the end (leaderboard rule)."""
+  """RC in percent, snapped to 100 when above 99 % and within 10 m of the end (`RouteCompletionTest`)."""
   fraction = jnp.clip(progress_m / jnp.maximum(length, 1e-6), 0.0, 1.0)
   snap = (fraction > config.infractions.completion_snap) & (length - progress_m < config.infractions.completion_snap_m)
   return jnp.where(snap, 100.0, 100.0 * fraction)
 
 
-def update_infractions(state: InfractionState, *, time, hit_vehicle, hit_pedestrian, hit_static, red_light, step_m,
-                       outside, speed, distance_to_route, completion, route_length, config: WorldConfig):
+def update_infractions(state: InfractionState, towns: Town, k: jax.Array, r: jax.Array, *, time, clock, center, yaw,
+                       hit_vehicle, hit_pedestrian, hit_static, step_m, speed, completion, route_length,
+                       config: WorldConfig):
   """Applies one step's observations; returns (new state, per-step events dict of float32 scalars).
 
   Args:
-    time: [] s after the step. hit_*: overlaps this step ([N], [M], []).
-    red_light: [] bool. step_m: [] m driven this step. outside: [] bool.
-    speed: [] m/s. distance_to_route: [] m. completion: [] percent.
+    towns, k, r: the stacked towns, the town and route index.
+    time: [] s after the step. clock: [] s, the lights' clock after the step.
+    center: [2] m, world frame, the ego's box centre after the step. yaw: [] rad.
+    hit_*: contacts this step ([N], [M], [] bool). step_m: [] m driven.
+    speed: [] m/s. completion: [] percent.
+    route_length: [] m, the counted length.
   """
   inf = config.infractions
-  vehicle_events, last_v = register(hit_vehicle, state.last_vehicle_hit, time, inf.collision_repeat_s)
-  pedestrian_events, last_p = register(hit_pedestrian, state.last_pedestrian_hit, time, inf.collision_repeat_s)
-  static_event, last_s = register(hit_static, state.last_static_hit, time, inf.collision_repeat_s)
-  stopped = jnp.where(speed < inf.blocked_speed, state.stopped_s + config.dt, 0.0)
   running = state.status == RUNNING
+  memory, counts = collisions_lib.register_collisions(
+      state.collision_memory, time=time, location=center, hit_vehicle=hit_vehicle & running,
+      hit_pedestrian=hit_pedestrian & running, hit_layout=hit_static & running)
+  n_red, last_red = register_red_lights(red_lights_crossed(towns, k, clock, center, yaw, config) & running,
+                                        state.last_red_light)
+  lanes, lane_events = lanes_lib.update_outside_lanes(state.lanes, towns, k, r, center, yaw, config.lane_width_m, running)
+  in_route, deviated = update_in_route(state.in_route, towns, k, r, center, route_length, config)
+  in_route = jax.tree.map(lambda new, old: jnp.where(running, new, old), in_route, state.in_route)
+  stopped = jnp.where(speed < inf.blocked_speed, state.stopped_s + config.dt, 0.0)
   status = jnp.where(completion >= 100.0, COMPLETED,
-                     jnp.where(distance_to_route > inf.deviation_m, DEVIATED,
+                     jnp.where(deviated, DEVIATED,
                                jnp.where(stopped >= inf.blocked_s, BLOCKED,
                                          jnp.where(time > inf.timeout_s_per_m * route_length + inf.timeout_base_s, TIMED_OUT, RUNNING))))
   status = jnp.where(running, status, state.status).astype(jnp.int32)
-  n_vehicle = jnp.sum(vehicle_events).astype(jnp.int32)
-  n_pedestrian = jnp.sum(pedestrian_events).astype(jnp.int32)
-  n_static = static_event.astype(jnp.int32)
-  n_red = red_light.astype(jnp.int32)
-  outside_m = jnp.where(outside, step_m, 0.0)
+  step_m = jnp.where(running, step_m, 0.0)
   new = InfractionState(
-      last_vehicle_hit=last_v, last_pedestrian_hit=last_p, last_static_hit=last_s, stopped_s=stopped,
-      driven_m=state.driven_m + step_m, outside_m=state.outside_m + outside_m,
-      collisions_vehicle=state.collisions_vehicle + n_vehicle, collisions_pedestrian=state.collisions_pedestrian + n_pedestrian,
-      collisions_static=state.collisions_static + n_static, red_lights=state.red_lights + n_red, status=status,
+      collision_memory=memory, lanes=lanes, in_route=in_route, last_red_light=last_red, stopped_s=stopped,
+      driven_m=state.driven_m + step_m,
+      collisions_vehicle=state.collisions_vehicle + counts["vehicle"],
+      collisions_pedestrian=state.collisions_pedestrian + counts["pedestrian"],
+      collisions_static=state.collisions_static + counts["layout"], red_lights=state.red_lights + n_red, status=status,
       end_time=jnp.where(running & (status != RUNNING), time, state.end_time))
   events = {
-      "collision_vehicle": n_vehicle.astype(jnp.float32),
-      "collision_pedestrian": n_pedestrian.astype(jnp.float32),
-      "collision_static": n_static.astype(jnp.float32),
+      "collision_vehicle": counts["vehicle"].astype(jnp.float32),
+      "collision_pedestrian": counts["pedestrian"].astype(jnp.float32),
+      "collision_static": counts["layout"].astype(jnp.float32),
       "red_light": n_red.astype(jnp.float32),
-      "outside_lanes_m": outside_m,
+      "outside_lanes_m": lane_events["wrong_m"],
+      "route_passed_m": lane_events["passed_m"],
       "driven_m": step_m,
       "route_deviation": (running & (status == DEVIATED)).astype(jnp.float32),
       "blocked": (running & (status == BLOCKED)).astype(jnp.float32),

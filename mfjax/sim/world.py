@@ -21,7 +21,8 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from mfjax.sim import dynamics, geometry, infractions as inf_lib, pedestrians as peds_lib, routes as routes_lib, traffic
+from mfjax.sim import (collisions as collisions_lib, dynamics, geometry, infractions as inf_lib, outside_lanes,
+                       pedestrians as peds_lib, routes as routes_lib, traffic)
 from mfjax.sim.config import WorldConfig
 from mfjax.sim.dynamics import EgoState
 from mfjax.sim.town import Town
@@ -114,12 +115,14 @@ def reset_world(towns: Town, rng: jax.Array, config: WorldConfig, town_choices: 
   if route_length_m is not None:
     route_length = jnp.minimum(route_length, jnp.asarray(route_length_m, route_length.dtype))
   progress = _progress(towns, k, r, zero_i, zero_i, ego, route_length, config)
+  center = ego.box_center(config)
   cycle = 4 * (config.traffic.green_s + config.traffic.yellow_s + config.traffic.all_red_s)
   return WorldState(
       town=k, route=r, time=jnp.zeros(()), clock_offset=jax.random.uniform(rng_clock, (), maxval=cycle), step=zero_i,
       ego=ego, vehicles=vehicles, pedestrians=pedestrians, progress=progress,
-      infractions=inf_lib.initial_infractions(config.traffic.num_vehicles, config.traffic.num_pedestrians), rng=rng,
-      route_length=route_length)
+      infractions=inf_lib.initial_infractions(outside_lanes.nearest_driving_lane(towns, k, center),
+                                              jnp.linalg.norm(center - start)),
+      rng=rng, route_length=route_length)
 
 
 def step_world(towns: Town, state: WorldState, action: jax.Array, config: WorldConfig) -> tuple[WorldState, dict]:
@@ -135,7 +138,7 @@ def step_world(towns: Town, state: WorldState, action: jax.Array, config: WorldC
 
   # 1. Ego, blocked by static obstacles.
   moved = dynamics.step_ego(state.ego, action, config)
-  blocked = inf_lib.static_overlaps(towns, k, moved.box_center(config), moved.yaw, half)
+  blocked = collisions_lib.static_overlaps(towns, k, moved.box_center(config), moved.yaw, half)
   ego = jax.tree.map(lambda old, new: jnp.where(blocked, old, new), state.ego, moved)
   ego = ego.replace(speed=jnp.where(blocked, 0.0, ego.speed))
   step_m = jnp.linalg.norm(ego.position - state.ego.position)
@@ -169,16 +172,10 @@ def step_world(towns: Town, state: WorldState, action: jax.Array, config: WorldC
   hit_vehicle = geometry.boxes_overlap(center, ego.yaw, half, vehicles.position, vehicles.yaw, vehicles.half_extent) & vehicles.valid
   ped_half2 = jnp.stack([ped_half, ped_half], -1)
   hit_pedestrian = geometry.boxes_overlap(center, ego.yaw, half, pedestrians.position, pedestrians.yaw, ped_half2) & pedestrians.valid
-  tail_before = inf_lib.tail_point(state.ego.box_center(config), state.ego.yaw, config)
-  tail_after = inf_lib.tail_point(center, ego.yaw, config)
-  red = inf_lib.crossed_red_light(towns, k, state.clock + config.dt, tail_before, tail_after, config)
-  bounds = towns.routes.lateral_bounds[k, r, progress.index]  # [2]
-  outside = (progress.lateral < bounds[0]) | (progress.lateral > bounds[1])
   infractions, events = inf_lib.update_infractions(
-      state.infractions, time=time, hit_vehicle=hit_vehicle & running, hit_pedestrian=hit_pedestrian & running,
-      hit_static=blocked & running, red_light=red & running, step_m=jnp.where(running, step_m, 0.0),
-      outside=outside, speed=ego.speed, distance_to_route=progress.distance, completion=progress.completion,
-      route_length=state.route_length, config=config)
+      state.infractions, towns, k, r, time=time, clock=state.clock + config.dt, center=center, yaw=ego.yaw,
+      hit_vehicle=hit_vehicle, hit_pedestrian=hit_pedestrian, hit_static=blocked, step_m=step_m, speed=ego.speed,
+      completion=progress.completion, route_length=state.route_length, config=config)
   events["progress_m"] = progress.progress_m - state.progress.progress_m
   new_state = state.replace(time=time, step=state.step + 1, ego=ego, vehicles=vehicles, pedestrians=pedestrians,
                             progress=progress, infractions=infractions, rng=rng)

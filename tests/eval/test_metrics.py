@@ -102,11 +102,32 @@ def test_aggregate_mean_std_and_per_km():
   assert out["penalty"] == pytest.approx(((0.6 + 0.49) / 2 + (1.0 + 0.42) / 2) / 2)
   # km driven: a = 1.0 * 2 + 0.5 * 1 = 2.5 km, b = 0.8 * 2 + 1.0 * 1 = 2.6 km.
   assert out["km_driven"] == pytest.approx(2.55)
-  assert out["infractions_per_km"]["collisions_vehicle"] == pytest.approx((1 / 2.5 + 1 / 2.6) / 2)
-  assert out["infractions_per_km"]["red_light"] == pytest.approx((2 / 2.5 + 1 / 2.6) / 2)
+  # Per km pooled over routes and evaluations (result_parser.py): 2 vehicles and 3 red lights over 5.1 km.
+  assert out["infractions_per_km"]["collisions_vehicle"] == pytest.approx(2 / 5.1)
+  assert out["infractions_per_km"]["red_light"] == pytest.approx(3 / 5.1)
+  assert out["evaluations"][0]["infractions_per_km"]["red_light"] == pytest.approx(2 / 2.5)
   assert out["infractions_per_km_std"]["red_light"] == pytest.approx(abs(2 / 2.5 - 1 / 2.6) / 2)
   assert out["infractions_per_km"]["collisions_pedestrian"] == 0.0
   assert out["infractions"]["red_light"] == pytest.approx(1.5)
+
+
+def test_outside_route_lanes_pct_is_pooled_over_completed_km():
+  # result_parser: 100 * sum of metres passed outside / sum of completed metres, over every route and repeat.
+  a = {**_record(100.0, 2000.0), "outside_m": 100.0}
+  b = {**_record(50.0, 1000.0), "outside_m": 0.0}
+  c = {**_record(80.0, 2000.0), "outside_m": 40.0}
+  d = {**_record(100.0, 1000.0)}  # no outside_m: counts 0
+  out = aggregate([a, b, c, d], repeats=2)
+  assert out["outside_route_lanes_pct"] == pytest.approx(100.0 * 140.0 / 5100.0)
+  assert out["evaluations"][0]["outside_route_lanes_pct"] == pytest.approx(100.0 * 100.0 / 2500.0)
+  assert out["evaluations"][1]["outside_route_lanes_pct"] == pytest.approx(100.0 * 40.0 / 2600.0)
+
+
+def test_route_completion_snap_boundaries_are_strict():
+  # RouteCompletionTest: RC > 99 % and distance < 10 m; exactly 99 % or exactly 10 m does not snap.
+  assert float(route_score(99.0, {}, 0.0, distance_to_end_m=1.0)["rc"]) == 99.0
+  assert float(route_score(99.5, {}, 0.0, distance_to_end_m=10.0)["rc"]) == 99.5
+  assert float(route_score(99.01, {}, 0.0, distance_to_end_m=9.99)["rc"]) == 100.0
 
 
 def test_aggregate_single_evaluation_and_jax_values():
