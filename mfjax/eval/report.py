@@ -8,8 +8,9 @@ writes into out_dir (it never overwrites an existing `results.json`):
     recordings (suite tag and routes, per-route records, per-mask-ratio
     aggregates, timing);
   * results.md: per agent and mask ratio DS, RC, IS (the infraction
-    penalty), each mean +- std over the repeats, and the infractions per km;
-    then one row per route;
+    penalty), each mean +- std over the repeats, the infractions per km and
+    the outside-route-lanes percentage (pooled over routes and repeats, as
+    TransFuser's `tools/result_parser.py`); then one row per route;
   * <agent>_r<ratio>_route<i>.gif for the routes in `gif_routes` (suite
     indices, repeat 0, every mask ratio).
 """
@@ -39,14 +40,16 @@ def markdown_table(results: dict[str, dict]) -> str:
   lines = []
   first = next(iter(results.values()))
   lines.append(f"# Closed loop: {first['suite']['tag']} on the `{first['world']}` world\n")
-  lines.append(f"Repeats: {first['repeats']}; mean +- std over repeats; IS = infraction penalty; "
-               "infractions per km of completed route.\n")
-  lines.append("| agent | mask ratio | DS | RC | IS | " + " | ".join(f"{SHORT_NAMES[n]}/km" for n in names) + " |")
-  lines.append("|---|---|---|---|---|" + "---|" * len(names))
+  lines.append(f"Repeats: {first['repeats']}; DS, RC, IS: mean +- std over repeats; IS = infraction penalty; "
+               "infractions per km of completed route and outside % (route metres passed outside the lanes per "
+               "completed metre), pooled over routes and repeats as TransFuser's result_parser.py does.\n")
+  lines.append("| agent | mask ratio | DS | RC | IS | " + " | ".join(f"{SHORT_NAMES[n]}/km" for n in names)
+               + " | outside % |")
+  lines.append("|---|---|---|---|---|" + "---|" * (len(names) + 1))
   for agent, result in results.items():
     for ratio, s in result["summary"].items():
       cells = [f"{s[k]:.2f} +- {s[k + '_std']:.2f}" for k in ("ds", "rc")] + [f"{s['penalty']:.3f} +- {s['penalty_std']:.3f}"]
-      cells += [f"{s['infractions_per_km'][n]:.2f}" for n in names]
+      cells += [f"{s['infractions_per_km'][n]:.2f}" for n in names] + [f"{s['outside_route_lanes_pct']:.2f}"]
       lines.append(f"| {agent} | {ratio} | " + " | ".join(cells) + " |")
   lines.append("\n## Routes\n")
   lines.append("| agent | ratio | repeat | route | town/route | weather | length m | RC | IS | DS | status | t s | "

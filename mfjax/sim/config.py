@@ -109,10 +109,9 @@ class ExpertConfig:
 
 @dataclasses.dataclass(frozen=True)
 class InfractionConfig:
-  """CARLA leaderboard 1.0 thresholds (REFERENCE.md)."""
+  """CARLA leaderboard 1.0 thresholds (REFERENCE.md); the collision repeat rule's constants are in `collisions.py`."""
 
-  collision_repeat_s: float = 5.0  # a repeat collision with the same actor within this counts once
-  deviation_m: float = 30.0  # farther than this from the route ends the route
+  deviation_m: float = 30.0  # InRouteTest offroad_max: this far (>=) from the route ends it; half of it is "unsafe"
   blocked_speed: float = 0.1  # m/s
   blocked_s: float = 180.0  # s below blocked_speed ends the route
   timeout_s_per_m: float = 0.8

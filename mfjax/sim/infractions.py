@@ -36,7 +36,6 @@ import jax
 import jax.numpy as jnp
 
 from mfjax.sim import collisions as collisions_lib, lights as lights_lib, outside_lanes as lanes_lib
-from mfjax.sim.collisions import NEAR_STATIC, NEVER, static_overlaps  # noqa: F401  (re-exported)
 from mfjax.sim.config import WorldConfig
 from mfjax.sim.town import Town
 
