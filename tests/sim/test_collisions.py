@@ -11,6 +11,7 @@ from mfjax.sim import collisions
 
 DT = 0.05
 NUM_VEHICLES, NUM_PEDESTRIANS = 3, 2
+STEPS = 800  # every scripted sequence is padded to this length (no contacts): one compile
 
 
 class ReferenceCollisionTest:
@@ -65,7 +66,10 @@ def run_contacts():
     vehicles = np.zeros((steps, NUM_VEHICLES), bool) if vehicles is None else vehicles
     pedestrians = np.zeros((steps, NUM_PEDESTRIANS), bool) if pedestrians is None else pedestrians
     layout = np.zeros(steps, bool) if layout is None else layout
-    out = run(jnp.asarray(locations, jnp.float32), jnp.asarray(vehicles), jnp.asarray(pedestrians), jnp.asarray(layout))
+    assert steps <= STEPS
+    pad = lambda a, value: np.concatenate([a, np.repeat(value, STEPS - steps, 0)])  # noqa: E731  one compile
+    out = run(jnp.asarray(pad(locations, locations[-1:]), jnp.float32), jnp.asarray(pad(vehicles, vehicles[:1] & False)),
+              jnp.asarray(pad(pedestrians, pedestrians[:1] & False)), jnp.asarray(pad(layout, layout[:1] & False)))
     reference = ReferenceCollisionTest()
     for t in range(steps):
       reference.tick(DT * (t + 1), np.asarray(locations[t], np.float64), vehicles[t], pedestrians[t], layout[t])

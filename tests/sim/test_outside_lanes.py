@@ -116,11 +116,11 @@ def test_nearest_lane_agrees_with_numpy_on_a_generated_town(env):
   rng = np.random.default_rng(0)
   queries = rng.uniform(bounds[:2], bounds[2:], (64, 2))
   got = jax.jit(jax.vmap(lambda p: outside_lanes.nearest_driving_lane(towns, jnp.int32(0), p)))(jnp.asarray(queries, jnp.float32))
-  a, b = pts[:, :-1], pts[:, 1:]
-  for q, distance, lane in zip(queries, np.asarray(got.distance), np.asarray(got.lane)):
-    ab = b - a
-    t = np.clip(np.sum((q - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-12), 0, 1)
-    d = np.linalg.norm(q - (a + t[..., None] * ab), axis=-1).min(axis=1)
-    d[~valid] = np.inf
-    assert distance == pytest.approx(d.min(), abs=1e-3)
-    assert d[lane] == pytest.approx(d.min(), abs=1e-3)
+  a, b = pts[None, :, :-1], pts[None, :, 1:]  # [1, L, P-1, 2]
+  q = queries[:, None, None]  # [Q, 1, 1, 2]
+  ab = b - a
+  t = np.clip(np.sum((q - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-12), 0, 1)
+  d = np.linalg.norm(q - (a + t[..., None] * ab), axis=-1).min(axis=2)  # [Q, L]
+  d[:, ~valid] = np.inf
+  np.testing.assert_allclose(np.asarray(got.distance), d.min(axis=1), atol=1e-3)
+  np.testing.assert_allclose(d[np.arange(len(queries)), np.asarray(got.lane)], d.min(axis=1), atol=1e-3)
