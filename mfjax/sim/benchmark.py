@@ -51,3 +51,37 @@ def benchmark_env(preset: str = "paper", batch_sizes=(1, 16, 64, 256), steps: in
       print(f"batch {batch:4d}: {results[batch]:10.0f} env steps/s  (median of {repeats} x {steps} steps, "
             f"compile + first run {compile_s:.1f} s)", flush=True)
   return results
+
+
+def benchmark_lane_search(preset: str = "cpu", batch: int = 64, calls: int = 20, repeats: int = 5,
+                          verbose: bool = True) -> dict[str, float]:
+  """ms per call of one batched `env.step` (no expert) and of the outside-lanes nearest-lane search alone.
+
+  Both are jitted over the same batch of fresh states and timed in the same
+  process (median of `repeats` x `calls` calls), so their ratio is the share
+  of the step the exact search over every lane segment costs.
+  """
+  from mfjax.sim import outside_lanes  # noqa: PLC0415  (only this benchmark needs it)
+
+  env = DrivingEnv(preset, split="eval", compute_expert=False)
+  state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
+  step = jax.jit(jax.vmap(env.step))
+  action = jnp.tile(jnp.array([0.0, 0.5, 0.0]), (batch, 1))
+  search = jax.jit(jax.vmap(lambda w: outside_lanes.nearest_driving_lane(env.towns, w.town, w.ego.box_center(env.config))))
+
+  def median_ms(fn) -> float:
+    jax.block_until_ready(fn())
+    times = []
+    for _ in range(repeats):
+      start = time.perf_counter()
+      for _ in range(calls):
+        out = fn()
+      jax.block_until_ready(out)
+      times.append((time.perf_counter() - start) * 1000.0 / calls)
+    return float(np.median(times))
+
+  out = {"step_ms": median_ms(lambda: step(state, action)), "lane_search_ms": median_ms(lambda: search(state.pipeline_state))}
+  if verbose:
+    print(f"{preset}, batch {batch}: env.step {out['step_ms']:.1f} ms, nearest-lane search {out['lane_search_ms']:.1f} ms "
+          f"({100.0 * out['lane_search_ms'] / out['step_ms']:.0f} % of the step)", flush=True)
+  return out

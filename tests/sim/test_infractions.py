@@ -135,6 +135,9 @@ def test_pushing_against_a_wall_for_over_5_s_counts_one_layout_collision(env, ji
   assert (stopped[-1] - stopped[0]) * env.config.dt > 5.0
   assert int(final.pipeline_state.infractions.status) == infractions.RUNNING
   assert np.all(speeds[stopped[0]:] < 1.5)
+  # ... and then stays at speed 0: the blocked timer (and the controller's stuck counter) keeps counting.
+  assert np.all(speeds[-80:] == 0.0)
+  assert float(final.pipeline_state.infractions.stopped_s) >= 4.0 - 1e-3
   assert float(np.sum(metrics["collision_static"])) == 1  # CollisionTest: layout never sets last_id; 3 m rule
   assert int(final.pipeline_state.infractions.collisions_static) == 1
 
