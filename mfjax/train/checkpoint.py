@@ -1,18 +1,38 @@
-"""Orbax checkpoints of a training run: periodic async saves, keep the last k, the config beside them.
+"""Orbax checkpoints of a training run: one locked writer, the config and stage in every step, checksums.
 
 A run directory holds:
 
-    RUN/config.json          the full Config of the run (written once, checked on resume)
+    RUN/run.lock             the writer's pid and host while a run uses the directory (mfjax.train.run_lock)
+    RUN/config.json          the full Config of the run (written when it starts fresh)
     RUN/checkpoints/<step>/  orbax checkpoints (the last k), each with the items
+        run/                 JSON: {'format', 'config', 'stage'}, the run that wrote this step
         state/               the TrainState (params, optimizer, step, rng)
         loop/                optional: what else an exact resume needs (the envs,
                              the replay buffer and the rollout rng of in-loop training)
+        sha256.json          checksums of every file of the step (mfjax.train.integrity),
+                             written once the async save has finished
+    RUN/broken_checkpoints/  step directories a resume found incomplete, moved aside (never deleted)
+
+Rules:
+  * one writer: `Checkpointer` holds RUN/run.lock until `close()`; a second
+    writer gets RunLockedError naming the owner;
+  * a new run never overwrites what an earlier one saved: starting in a
+    directory that holds checkpoints raises unless `resume=True`;
+  * `resume=True` continues the latest complete step. Its stored config must
+    equal the current one except the bookkeeping fields in `RESUMABLE_FIELDS`,
+    and its stored stage must be the current stage; every differing field is
+    named. A missing directory is refused; an existing one without checkpoints
+    starts fresh with a warning (a run killed before its first save);
+  * a step is complete when orbax finalised it and its checksum manifest lists
+    files that all exist. Incomplete steps are skipped with a warning naming
+    them (and moved aside by a resuming writer); a file whose bytes differ from
+    its checksum is an IntegrityError naming the file, never loaded;
+  * steps written before the `run` item existed (format 1) are still read,
+    with the config from RUN/config.json and a warning that they carry no
+    checksums.
 
 `load_run(run_dir)` gives a run's config and params without building its
 optimizer or loop (for evaluation and `--init_from`).
-
-Starting a run in a directory that already holds checkpoints raises unless
-`resume=True`, so a new run never overwrites what an earlier one saved.
 """
 
 from __future__ import annotations
@@ -20,12 +40,27 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
+import time
+import warnings
 from typing import Any, Optional
 
 import jax
 import orbax.checkpoint as ocp
 
 from mfjax.configs import Config, config_from_dict
+from mfjax.train.integrity import CHECKSUMS, read_checksums, verify_checksums, write_checksums, write_json_atomic
+from mfjax.train.run_lock import RunLock
+
+FORMAT = 2  # 1: state/loop only; 2: + the run item and sha256.json
+RUN_ITEM = "run"
+# Fields a resumed run may change: they decide when to log and save, not what is computed.
+RESUMABLE_FIELDS = ("train.log_every", "train.checkpoint_every", "train.keep_checkpoints")
+MODEL_SECTIONS = ("camera", "lidar", "model")  # the sections that decide the parameter tree
+
+
+class CheckpointMismatchError(ValueError):
+  """A checkpoint belongs to another config or stage than the one asked for; the message names the fields."""
 
 
 def config_to_dict(config: Config) -> dict:
@@ -33,68 +68,212 @@ def config_to_dict(config: Config) -> dict:
   return json.loads(json.dumps(dataclasses.asdict(config)))
 
 
-class Checkpointer:
-  """Saves and restores `TrainState`s of one run directory (see the module docstring)."""
+def config_differences(saved: dict, current: dict, sections: Optional[tuple[str, ...]] = None) -> list[str]:
+  """Dotted names of every field whose value differs between two config dicts (e.g. 'model.vit_layers: 2 -> 3')."""
+  found = []
 
-  def __init__(self, run_dir: str, config: Config, resume: bool = False, async_save: bool = True):
+  def walk(a, b, path):
+    if isinstance(a, dict) and isinstance(b, dict):
+      for key in sorted(set(a) | set(b)):
+        walk(a.get(key), b.get(key), f"{path}.{key}" if path else key)
+    elif a != b:
+      found.append(f"{path}: {a!r} -> {b!r}")
+
+  for key in sorted(set(saved) | set(current)):
+    if sections is None or key in sections:
+      walk(saved.get(key), current.get(key), key)
+  return found
+
+
+def _step_dirs(directory: str) -> list[int]:
+  if not os.path.isdir(directory):
+    return []
+  return sorted(int(name) for name in os.listdir(directory) if name.isdigit())
+
+
+def step_problem(step_dir: str) -> Optional[str]:
+  """Why a step directory cannot be used (a short phrase), or None when it is complete."""
+  if not os.path.isfile(os.path.join(step_dir, "_CHECKPOINT_METADATA")):
+    return "orbax never finalised it (no _CHECKPOINT_METADATA)"
+  if not os.path.isdir(os.path.join(step_dir, "state")):
+    return "it has no state/ item"
+  if not os.path.isdir(os.path.join(step_dir, RUN_ITEM)):
+    return None  # format 1: nothing more to check
+  sums = read_checksums(step_dir)
+  if sums is None:
+    return f"it has no {CHECKSUMS} (the save did not finish)"
+  missing = [name for name in sums if not os.path.isfile(os.path.join(step_dir, name))]
+  if missing:
+    return f"{len(missing)} file(s) listed in {CHECKSUMS} are missing, e.g. {missing[0]}"
+  return None
+
+
+def latest_complete_step(directory: str, step: Optional[int] = None) -> tuple[Optional[int], list[tuple[int, str]]]:
+  """(the newest complete step, or `step` if given and complete; [(newer broken step, why)]).
+
+  A requested `step` that is absent or incomplete raises FileNotFoundError naming it.
+  """
+  if step is not None:
+    problem = "it does not exist" if step not in _step_dirs(directory) else step_problem(os.path.join(directory, str(step)))
+    if problem:
+      raise FileNotFoundError(f"checkpoint {os.path.join(directory, str(step))} cannot be used: {problem}")
+    return step, []
+  broken = []
+  for candidate in reversed(_step_dirs(directory)):
+    problem = step_problem(os.path.join(directory, str(candidate)))
+    if problem is None:
+      return candidate, broken
+    broken.append((candidate, problem))
+  return None, broken
+
+
+def _warn_broken(directory: str, broken: list[tuple[int, str]], using: Optional[int]) -> None:
+  for step, why in broken:
+    warnings.warn(f"skipping incomplete checkpoint {os.path.join(directory, str(step))}: {why}; "
+                  + (f"using step {using}" if using is not None else "no complete step is left"), stacklevel=3)
+
+
+def _read_run_item(directory: str, step: int) -> Optional[dict]:
+  """The `run` item ({'format', 'config', 'stage'}) of a step, or None for a format-1 step."""
+  step_dir = os.path.join(directory, str(step))
+  if not os.path.isdir(os.path.join(step_dir, RUN_ITEM)):
+    return None
+  manager = _read_only_manager(os.path.dirname(directory))
+  try:
+    return manager.restore(step, args=ocp.args.Composite(**{RUN_ITEM: ocp.args.JsonRestore()}))[RUN_ITEM]
+  finally:
+    manager.close()
+
+
+def _verify(directory: str, step: int, items: tuple[str, ...]) -> None:
+  step_dir = os.path.join(directory, str(step))
+  if read_checksums(step_dir) is None:
+    warnings.warn(f"{step_dir} was written without checksums (mfjax checkpoint format 1): loading it unverified",
+                  stacklevel=3)
+    return
+  verify_checksums(step_dir, items)
+
+
+class Checkpointer:
+  """The one writer of a run directory: saves and restores `TrainState`s (see the module docstring)."""
+
+  def __init__(self, run_dir: str, config: Config, resume: bool = False, async_save: bool = True,
+               stage: Optional[str] = None):
     self.run_dir = os.path.abspath(run_dir)
     self.directory = os.path.join(self.run_dir, "checkpoints")
+    self.config, self.stage = config, stage
+    if resume and not os.path.isdir(self.run_dir):
+      raise FileNotFoundError(f"--resume: {self.run_dir} does not exist; drop --resume to start a new run there")
+    self.lock = RunLock(self.run_dir).acquire()
+    try:
+      self._open(resume, async_save)
+    except BaseException:
+      self.lock.release()
+      raise
+    self._pending: list[int] = []
+
+  def _open(self, resume: bool, async_save: bool) -> None:
     config_path = os.path.join(self.run_dir, "config.json")
-    existing = os.path.isdir(self.directory) and any(name.isdigit() for name in os.listdir(self.directory))
-    if existing and not resume:
+    current = config_to_dict(self.config)
+    if _step_dirs(self.directory) and not resume:
       raise FileExistsError(
-          f"{self.directory} already holds checkpoints; pass --resume to continue that run or choose another --out_dir"
-      )
-    if resume and os.path.exists(config_path):
-      with open(config_path) as f:
-        saved = json.load(f)
-      current = config_to_dict(config)
-      changed = sorted(
-          f"{section}.{key}" for section in current if isinstance(current[section], dict)
-          for key in current[section] if saved.get(section, {}).get(key) != current[section][key]
-          and section != "train"
-      )
-      if changed:
-        raise ValueError(f"--resume with a config that differs from the saved run in: {', '.join(changed)}")
-    os.makedirs(self.run_dir, exist_ok=True)
-    if not os.path.exists(config_path):
-      with open(config_path, "w") as f:
-        json.dump(config_to_dict(config), f, indent=2)
+          f"{self.directory} already holds checkpoints; pass --resume to continue that run or choose another --out_dir")
+    self.resume_step = None
+    if resume:
+      step, broken = latest_complete_step(self.directory)
+      for bad, why in broken:  # the writer moves incomplete steps aside so that new saves can use their numbers
+        aside = os.path.join(self.run_dir, "broken_checkpoints", f"{bad}.{time.strftime('%Y%m%dT%H%M%S')}")
+        os.makedirs(os.path.dirname(aside), exist_ok=True)
+        shutil.move(os.path.join(self.directory, str(bad)), aside)
+        warnings.warn(f"--resume: checkpoint step {bad} is incomplete ({why}); moved it to {aside}"
+                      + (f" and resuming from step {step}" if step is not None else ""), stacklevel=3)
+      run = _read_run_item(self.directory, step) if step is not None else None
+      if run is not None:
+        saved, where = run["config"], f"checkpoint step {step}"
+      elif os.path.exists(config_path):
+        with open(config_path) as f:
+          saved, where = json.load(f), config_path
+      else:
+        saved, where = None, None
+      if saved is not None:
+        changed = [d for d in config_differences(saved, current) if d.split(":")[0] not in RESUMABLE_FIELDS]
+        if changed:
+          raise CheckpointMismatchError(
+              f"--resume with a config that differs from {where} in: {'; '.join(changed)}")
+      if run is not None and self.stage is not None and run.get("stage") not in (None, self.stage):
+        raise CheckpointMismatchError(
+            f"--resume: {self.run_dir} is a {run['stage']!r} run (checkpoint step {step}); it cannot continue as "
+            f"{self.stage!r} (start {self.stage} in a new --out_dir, e.g. with --init_from {self.run_dir})")
+      if step is None:
+        warnings.warn(f"--resume: {self.run_dir} holds no complete checkpoint; starting the run from step 0",
+                      stacklevel=3)
+      self.resume_step = step
+    if self.resume_step is None:
+      os.makedirs(self.run_dir, exist_ok=True)
+      write_json_atomic(config_path, current)  # a fresh start: replaces a config.json left by a run with no checkpoint
     options = ocp.CheckpointManagerOptions(
-        max_to_keep=config.train.keep_checkpoints, create=True, enable_async_checkpointing=async_save
-    )
+        max_to_keep=self.config.train.keep_checkpoints, create=True, enable_async_checkpointing=async_save)
     self.manager = ocp.CheckpointManager(self.directory, options=options)
 
   def latest_step(self) -> Optional[int]:
-    return self.manager.latest_step()
+    """The newest complete step (saved by this writer or found when resuming)."""
+    self._finish_pending()
+    return latest_complete_step(self.directory)[0]
 
   def save(self, step: int, state: Any, loop: Any = None, force: bool = False) -> bool:
-    """Starts an (async) save of `state` (and `loop`, if given) at `step`; returns whether one was started."""
-    items = {"state": ocp.args.StandardSave(state)}
+    """Starts an (async) save of `state` (and `loop`, if given) at `step`; returns whether one was started.
+
+    The step's checksums are written when the save has finished: at the next
+    save, `wait()` or `close()`.
+    """
+    self._finish_pending()
+    run = {"format": FORMAT, "config": config_to_dict(self.config), "stage": self.stage}
+    items = {"state": ocp.args.StandardSave(state), RUN_ITEM: ocp.args.JsonSave(run)}
     if loop is not None:
       items["loop"] = ocp.args.StandardSave(loop)
-    return self.manager.save(step, args=ocp.args.Composite(**items), force=force)
+    started = self.manager.save(step, args=ocp.args.Composite(**items), force=force)
+    if started:
+      self._pending.append(int(step))
+    return started
+
+  def _finish_pending(self) -> None:
+    if not getattr(self, "_pending", None):
+      return
+    self.manager.wait_until_finished()
+    for step in self._pending:
+      step_dir = os.path.join(self.directory, str(step))
+      if os.path.isdir(step_dir):
+        write_checksums(step_dir)
+    self._pending = []
 
   def restore(self, abstract_state: Any, step: Optional[int] = None, abstract_loop: Any = None) -> Any:
-    """Restores the state at `step` (default: the latest) into the structure of `abstract_state`.
+    """Restores the state at `step` (default: the latest complete one), verified, into `abstract_state`'s structure.
 
     With `abstract_loop`, returns (state, loop); the checkpoint must hold a loop item.
     """
-    step = self.latest_step() if step is None else step
+    self._finish_pending()
     if step is None:
-      raise FileNotFoundError(f"no checkpoint in {self.directory}")
+      step = self.resume_step if self.resume_step is not None else latest_complete_step(self.directory)[0]
+    if step is None:
+      raise FileNotFoundError(f"no complete checkpoint in {self.directory}")
     items = {"state": ocp.args.StandardRestore(_abstract(abstract_state))}
     if abstract_loop is not None:
       items["loop"] = ocp.args.StandardRestore(_abstract(abstract_loop))
+    _verify(self.directory, step, tuple(items))
     restored = self.manager.restore(step, args=ocp.args.Composite(**items))
     return restored["state"] if abstract_loop is None else (restored["state"], restored["loop"])
 
   def wait(self) -> None:
-    self.manager.wait_until_finished()
+    """Blocks until every started save is on disk with its checksums."""
+    self._finish_pending()
 
   def close(self) -> None:
-    self.manager.wait_until_finished()
-    self.manager.close()
+    """Waits for the saves, closes orbax and releases RUN/run.lock."""
+    try:
+      self._finish_pending()
+      self.manager.close()
+    finally:
+      self.lock.release()
 
 
 def _abstract(tree: Any) -> Any:
@@ -108,19 +287,64 @@ def _read_only_manager(run_dir: str) -> ocp.CheckpointManager:
   return ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(read_only=True))
 
 
+def run_info(run_dir: str, step: Optional[int] = None) -> tuple[Config, Optional[str], int]:
+  """(config, stage, step) of a run's checkpoint at `step` (None: the latest complete one), read from the step.
+
+  The step's stored config must agree with RUN/config.json when both exist
+  (CheckpointMismatchError naming every differing field). Format-1 steps have
+  no stored config or stage: RUN/config.json and None.
+  """
+  directory = os.path.join(os.path.abspath(run_dir), "checkpoints")
+  if not os.path.isdir(directory):
+    raise FileNotFoundError(f"{run_dir} holds no checkpoints/ directory (expected a training run directory)")
+  chosen, broken = latest_complete_step(directory, step)
+  _warn_broken(directory, broken, chosen)
+  if chosen is None:
+    raise FileNotFoundError(f"no complete checkpoint in {directory}")
+  run = _read_run_item(directory, chosen)
+  config_path = os.path.join(os.path.abspath(run_dir), "config.json")
+  if run is None:
+    return load_config(run_dir), None, chosen
+  if os.path.exists(config_path):
+    with open(config_path) as f:
+      on_disk = json.load(f)
+    changed = config_differences(run["config"], on_disk)
+    if changed:
+      raise CheckpointMismatchError(
+          f"{config_path} describes another run than checkpoint step {chosen}: {'; '.join(changed)} "
+          "(checkpoint value -> config.json value)")
+  return config_from_dict(run["config"]), run.get("stage"), chosen
+
+
 def _restore_state(run_dir: str, abstract_state: Any, step: Optional[int]) -> tuple[Any, int]:
-  """The `state` item of a run's checkpoint at `step` (None: the latest), and that step."""
+  """The verified `state` item of a run's checkpoint at `step` (None: the latest complete one), and that step."""
+  directory = os.path.join(os.path.abspath(run_dir), "checkpoints")
+  chosen, broken = latest_complete_step(directory, step)
+  _warn_broken(directory, broken, chosen)
+  if chosen is None:
+    raise FileNotFoundError(f"no complete checkpoint in {directory}")
+  _verify(directory, chosen, ("state",))
   manager = _read_only_manager(run_dir)
-  step = manager.latest_step() if step is None else step
-  if step is None:
-    raise FileNotFoundError(f"no checkpoint in {manager.directory}")
-  restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(_abstract(abstract_state))))
-  manager.close()
-  return restored["state"], int(step)
+  try:
+    restored = manager.restore(chosen, args=ocp.args.Composite(state=ocp.args.StandardRestore(_abstract(abstract_state))))
+  finally:
+    manager.close()
+  return restored["state"], int(chosen)
 
 
-def restore_params(run_dir: str, abstract_state: Any, step: Optional[int] = None) -> Any:
-  """Params of a saved run (for `--init_from`), restored into the structure of `abstract_state`."""
+def restore_params(run_dir: str, abstract_state: Any, step: Optional[int] = None, config: Optional[Config] = None) -> Any:
+  """Params of a saved run (for `--init_from`), restored into the structure of `abstract_state`.
+
+  With `config`, the saved run must have the same camera, lidar and model
+  fields (CheckpointMismatchError naming those that differ) instead of a
+  parameter-tree mismatch.
+  """
+  if config is not None:
+    saved, _, _ = run_info(run_dir, step)
+    changed = config_differences(config_to_dict(saved), config_to_dict(config), MODEL_SECTIONS)
+    if changed:
+      raise CheckpointMismatchError(
+          f"--init_from {run_dir}: its network differs from this run's in: {'; '.join(changed)} (saved -> this run)")
   return _restore_state(run_dir, abstract_state, step)[0].params
 
 
@@ -134,13 +358,13 @@ def load_config(run_dir: str) -> Config:
 
 
 def load_run(run_dir: str, step: Optional[int] = None) -> tuple[Config, Any, int]:
-  """(config, params, step) of a saved run, e.g. to evaluate it; step None = the latest checkpoint."""
+  """(config, params, step) of a saved run, e.g. to evaluate it; step None = the latest complete checkpoint."""
   from mfjax.models import MaskFuser
   from mfjax.synthetic import random_batch
   from mfjax.train.optimizer import make_optimizer
   from mfjax.train.state import create_train_state
 
-  config = load_config(run_dir)
+  config, _, step = run_info(run_dir, step)
   model, optimizer = MaskFuser(config), make_optimizer(config.optimizer, config.train.steps)
   abstract = jax.eval_shape(
       lambda: create_train_state(model, optimizer, random_batch(jax.random.key(0), config, 1)[0], 0))

@@ -20,10 +20,16 @@ bar showing the loss and samples/s; checkpoints (orbax, async, last k) every
 the latest one (in-loop runs also restore the envs, replay ring and rollout
 rng, so the resumed run ends where an uninterrupted one would);
 `init_from` starts from another run's parameters (pretraining -> imitation).
+
+The loop stops early, and raises, on a non-finite loss, gradient or update
+(NonFiniteError; the state is not saved, the last finite checkpoint is
+kept) and on SIGINT / SIGTERM (TrainingInterrupted, after the current step
+and a final checkpoint); see mfjax.train.stops.
 """
 
 from __future__ import annotations
 
+import signal
 import time
 from collections.abc import Callable
 from typing import Any, Literal, Optional
@@ -31,13 +37,14 @@ from typing import Any, Literal, Optional
 import jax
 from tqdm.auto import tqdm
 
-from mfjax.configs import Config
+from mfjax.configs import Config, TrainConfig
 from mfjax.models import MaskFuser
 from mfjax.train.checkpoint import Checkpointer, restore_params
 from mfjax.train.metrics import MetricsWriter
 from mfjax.train.optimizer import make_optimizer
 from mfjax.train.parallel import check_divisible, data_mesh, parallel_update, replicate, shard_batch
 from mfjax.train.state import TrainState, create_train_state
+from mfjax.train.stops import NonFiniteError, StopSignals, TrainingInterrupted, first_non_finite
 from mfjax.train.step import Stage, make_update_fn
 from mfjax.types import Labels, SensorInput
 
@@ -136,10 +143,14 @@ def run_training(
   """Trains and returns the final state (see the module docstring).
 
   `stop_at` ends the loop early after that many total steps (as if the run
-  had been killed there), for tests and for splitting a run.
+  had been killed there), for tests and for splitting a run. Raises
+  NonFiniteError (nothing non-finite saved) or TrainingInterrupted (after a
+  final checkpoint) when the run stops early; RUN/run.lock is held throughout.
   """
   config.validate()
   train = config.train
+  if num_devices is not None and num_devices < 1:
+    raise ValueError(f"num_devices must be >= 1 (or None for all devices), got {num_devices}")
   mesh = data_mesh(num_devices)
   check_divisible(train.batch_size, mesh.devices.size)
   in_loop = batch_fn is None
@@ -157,43 +168,82 @@ def run_training(
     example, _ = batch_fn(0)
     if example.batch_size != train.batch_size:
       raise ValueError(f"batch_fn gives batches of {example.batch_size}, train.batch_size is {train.batch_size}")
-  checkpointer = Checkpointer(run_dir, config, resume=resume)
-  model = MaskFuser(config)
-  optimizer = make_optimizer(config.optimizer, train.steps)
-  state = jax.jit(lambda x: create_train_state(model, optimizer, x, train.seed))(example)
-  if init_from is not None:
-    state = state.replace(params=restore_params(init_from, state))
-    state = state.replace(opt_state=optimizer.init(state.params))
-  update = make_update_fn(model, optimizer, stage, axis_name="data")
-  source: Any = _RolloutSource(state, update, mesh, config) if in_loop else _BatchSource(state, update, mesh, mode, batch_fn)
-  if resume and checkpointer.latest_step() is not None:
-    source.restore(checkpointer)
-  else:
-    source.warmup()
+  checkpointer = Checkpointer(run_dir, config, resume=resume, stage=stage)
+  try:
+    model = MaskFuser(config)
+    optimizer = make_optimizer(config.optimizer, train.steps)
+    state = jax.jit(lambda x: create_train_state(model, optimizer, x, train.seed))(example)
+    if init_from is not None:
+      state = state.replace(params=restore_params(init_from, state, config=config))
+      state = state.replace(opt_state=optimizer.init(state.params))
+    update = make_update_fn(model, optimizer, stage, axis_name="data")
+    source: Any = (_RolloutSource(state, update, mesh, config) if in_loop
+                   else _BatchSource(state, update, mesh, mode, batch_fn))
+    if checkpointer.resume_step is not None:
+      source.restore(checkpointer)
+    else:
+      source.warmup()
+    last = train.steps if stop_at is None else min(stop_at, train.steps)
+    return train_loop(source, checkpointer, MetricsWriter(run_dir), train, last, stage, progress)
+  finally:
+    checkpointer.close()
 
-  writer = MetricsWriter(run_dir)
+
+def train_loop(source: Any, checkpointer: Checkpointer, writer: MetricsWriter, train: TrainConfig, last: int,
+               desc: str = "train", progress: bool = True) -> Any:
+  """Advances `source` to step `last`, logging, checking finiteness and saving; returns its final state.
+
+  `source` has `.state` (with `.step`), `.advance() -> metrics` (device
+  scalars, 'finite' among them), `.save(checkpointer, step)`,
+  `.steps_per_call` and `.frames_per_call`. Every call's metrics are kept on
+  the device and fetched together at the next log, save or stop, where the
+  'finite' flags are checked before anything is saved.
+  """
   first = int(source.state.step)
-  last = train.steps if stop_at is None else min(stop_at, train.steps)
-  bar = tqdm(total=train.steps, initial=first, desc=stage, disable=not progress, dynamic_ncols=True)
+  saved = checkpointer.resume_step
+  bar = tqdm(total=train.steps, initial=first, desc=desc, disable=not progress, dynamic_ncols=True)
   tick, tick_step, done = time.perf_counter(), first, first
-  while done < last:
-    metrics = source.advance()
-    before, done = done, done + source.steps_per_call
-    bar.update(source.steps_per_call)
-    if _crossed(before, done, train.log_every) or done >= last:
-      metrics = jax.device_get(metrics)
-      now = time.perf_counter()
-      elapsed = max(now - tick, 1e-9)
-      rates = {"samples_per_s": (done - tick_step) * train.batch_size / elapsed}
-      if source.frames_per_call:
-        rates["frames_per_s"] = (done - tick_step) // source.steps_per_call * source.frames_per_call / elapsed
-      tick, tick_step = now, done
-      row = writer.write(done, {**{k: float(v) for k, v in metrics.items()}, **rates})
-      bar.set_postfix(loss=f"{row['total']:.4f}", samples_per_s=f"{rates['samples_per_s']:.1f}")
-    if _crossed(before, done, train.checkpoint_every) or done >= last:
-      source.save(checkpointer, done)
-  bar.close()
-  checkpointer.close()
+  history: list[tuple[int, dict]] = []  # (step after the call, device metrics) since the last check
+  try:
+    with StopSignals() as stops:
+      while done < last:
+        metrics = source.advance()
+        before, done = done, done + source.steps_per_call
+        history.append((done, metrics))
+        bar.update(source.steps_per_call)
+        log = _crossed(before, done, train.log_every) or done >= last
+        save = _crossed(before, done, train.checkpoint_every) or done >= last
+        stop = stops.signum is not None
+        if not (log or save or stop):
+          continue
+        fetched, history = jax.device_get(history), []
+        bad = first_non_finite(fetched)
+        if bad is not None:
+          step, terms = bad
+          writer.write(step, {k: float(v) for k, v in dict(fetched)[step].items()})
+          where = (f"the last finite checkpoint is step {saved} in {checkpointer.directory}" if saved is not None
+                   else "no checkpoint had been saved")
+          raise NonFiniteError(f"step {step}: non-finite {', '.join(terms)}; stopped without saving that state; "
+                               f"{where}")
+        if log:
+          now = time.perf_counter()
+          elapsed = max(now - tick, 1e-9)
+          rates = {"samples_per_s": (done - tick_step) * train.batch_size / elapsed}
+          if source.frames_per_call:
+            rates["frames_per_s"] = (done - tick_step) // source.steps_per_call * source.frames_per_call / elapsed
+          tick, tick_step = now, done
+          row = writer.write(done, {**{k: float(v) for k, v in fetched[-1][1].items()}, **rates})
+          bar.set_postfix(loss=f"{row['total']:.4f}", samples_per_s=f"{rates['samples_per_s']:.1f}")
+        if save or stop:
+          source.save(checkpointer, done)
+          saved = done
+        if stop:
+          checkpointer.wait()
+          name = signal.Signals(stops.signum).name
+          raise TrainingInterrupted(f"stopped by {name} after step {done}: checkpoint saved at step {done} in "
+                                    f"{checkpointer.directory}; continue with --resume", stops.signum)
+  finally:
+    bar.close()
   return source.state
 
 

@@ -34,7 +34,7 @@ def read_metrics(path: str) -> list[dict]:
   return [rows[step] for step in sorted(rows)]
 
 
-NOT_LOSSES = ("step", "samples_per_s", "frames_per_s", "grad_norm", "buffer_size", "reward")
+NOT_LOSSES = ("step", "samples_per_s", "frames_per_s", "grad_norm", "buffer_size", "reward", "finite")
 
 
 def plot_loss_curves(path: str, out_png: str) -> str:

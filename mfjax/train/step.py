@@ -7,6 +7,7 @@
     grads      = d objective / d params                # this device's shard
     grads, metrics = pmean(., axis_name)               # when axis_name is set
     params     = AdamW(params, grads)
+    metrics['finite'] = 1.0 if the terms, grads, params and optimizer state are all finite, else 0.0
 
 With `axis_name=None` it is a plain single-device step; with a name it runs
 under `jax.shard_map` (mesh axis) or `jax.pmap` (axis_name) unchanged, and the
@@ -20,6 +21,7 @@ from collections.abc import Callable
 from typing import Literal, Optional
 
 import jax
+import jax.numpy as jnp
 import optax
 
 from mfjax.layers.masking import per_sample_noise
@@ -60,6 +62,12 @@ def augment_inputs(inputs: SensorInput, rng: jax.Array, sample_ids: jax.Array, r
   return inputs.replace(image=image, lidar_bev=lidar_bev)
 
 
+def all_finite(tree) -> jax.Array:
+  """[] float32: 1.0 when every float leaf of `tree` is free of NaN and inf, else 0.0 (one flag for the step)."""
+  flags = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree) if jnp.issubdtype(jnp.result_type(x), jnp.inexact)]
+  return jnp.all(jnp.stack(flags)).astype(jnp.float32) if flags else jnp.ones((), jnp.float32)
+
+
 def make_update_fn(
     model: MaskFuser, optimizer: optax.GradientTransformation, stage: Stage, axis_name: Optional[str] = None
 ) -> Callable[[TrainState, SensorInput, Optional[Labels], jax.Array], tuple[TrainState, dict]]:
@@ -86,8 +94,9 @@ def make_update_fn(
     if axis_name is not None:
       grads, terms = jax.lax.pmean((grads, terms), axis_name)
     updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-    metrics = dict(terms, grad_norm=optax.global_norm(grads))
-    new_state = state.replace(params=optax.apply_updates(state.params, updates), opt_state=opt_state, step=state.step + 1)
+    params = optax.apply_updates(state.params, updates)
+    metrics = dict(terms, grad_norm=optax.global_norm(grads), finite=all_finite((terms, grads, params, opt_state)))
+    new_state = state.replace(params=params, opt_state=opt_state, step=state.step + 1)
     return new_state, metrics
 
   return update

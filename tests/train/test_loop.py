@@ -64,7 +64,7 @@ def test_the_update_compiles_once():
 def test_resume_with_a_different_model_is_refused(config, tmp_path):
   from mfjax.train import Checkpointer
 
-  Checkpointer(str(tmp_path), config)
+  Checkpointer(str(tmp_path), config).close()
   other = get_config("tiny", overrides=["model.vit_layers=3"])
   with pytest.raises(ValueError, match="model.vit_layers"):
     Checkpointer(str(tmp_path), other, resume=True)
