@@ -7,12 +7,16 @@
 Only the parameters the driving forward pass uses are kept (the tree of
 `MaskFuser.init` at mask ratio 0 without reconstruction): the MAE decoder and
 reconstruction heads are pretraining-only. The weights stay float32.
+`sha256.json` beside them holds the checksum of each of the three files;
+loading verifies it first and raises IntegrityError naming a file whose
+bytes changed (a model without it loads with a warning that it is unverified).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import warnings
 from typing import Any
 
 import flax.serialization
@@ -21,6 +25,7 @@ import numpy as np
 
 from mfjax.configs import Config, config_from_dict
 from mfjax.train.checkpoint import config_to_dict, load_run
+from mfjax.train.integrity import CHECKSUMS, verify_checksums, write_checksums
 
 FILES = ("config.json", "params.msgpack", "meta.json")
 # The cpu-preset model trained by the command in BUILD_NOTES.md, shipped for the closed-loop default run.
@@ -64,14 +69,19 @@ def export_driving_model(run_dir: str, out_dir: str, step: int | None = None, no
           "note": note}
   with open(os.path.join(out_dir, "meta.json"), "w") as f:
     json.dump(meta, f, indent=2)
+  write_checksums(out_dir, FILES)
   return out_dir
 
 
 def load_driving_model(directory: str) -> tuple[Config, Any, dict]:
-  """(config, params, meta) of an exported driving model."""
+  """(config, params, meta) of an exported driving model, its files verified against sha256.json."""
   for name in FILES:
     if not os.path.exists(os.path.join(directory, name)):
       raise FileNotFoundError(f"{directory} lacks {name}: not an exported driving model (export_driving_model)")
+  if os.path.exists(os.path.join(directory, CHECKSUMS)):
+    verify_checksums(directory)
+  else:
+    warnings.warn(f"{directory} has no {CHECKSUMS}: loading an unverified model", stacklevel=2)
   with open(os.path.join(directory, "config.json")) as f:
     config = config_from_dict(json.load(f))
   with open(os.path.join(directory, "params.msgpack"), "rb") as f:

@@ -26,6 +26,8 @@ def test_a_saved_run_exports_to_a_driving_model_with_the_same_waypoints(tmp_path
   loaded_config, params, step = load_run(str(run))
   assert loaded_config == config and step == 3
   export_driving_model(str(run), str(tmp_path / "model"))
+  assert sorted(json.loads((tmp_path / "model" / "sha256.json").read_text())["sha256"]) == sorted(
+      ["config.json", "meta.json", "params.msgpack"])
   exported_config, exported, meta = load_driving_model(str(tmp_path / "model"))
   assert exported_config == config and meta["step"] == 3 and meta["parameters"] > 0
   expected = model.apply(state.params, inputs)[0].waypoints
