@@ -219,7 +219,14 @@ class OptimizerConfig:
   grad_clip_norm: float = 0.0  # 0 disables clipping
 
   def validate(self) -> None:
-    _check(self.learning_rate > 0, f"optimizer.learning_rate must be > 0, got {self.learning_rate}")
+    _check(math.isfinite(self.learning_rate) and self.learning_rate > 0,
+           f"optimizer.learning_rate must be finite and > 0, got {self.learning_rate}")
+    for name in ("weight_decay", "decay_factor", "grad_clip_norm"):
+      value = getattr(self, name)
+      _check(math.isfinite(value) and value >= 0, f"optimizer.{name} must be finite and >= 0, got {value}")
+    for name in ("b1", "b2"):
+      value = getattr(self, name)
+      _check(0.0 <= value < 1.0, f"optimizer.{name} must be in [0, 1), got {value}")
     _check(0.0 <= self.decay_at_fraction <= 1.0, f"optimizer.decay_at_fraction must be in [0, 1], got {self.decay_at_fraction}")
 
 

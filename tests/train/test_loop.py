@@ -58,7 +58,13 @@ def test_the_update_compiles_once():
     inputs, labels = batches(i)
     state, metrics = step(state, shard_batch(inputs, mesh), shard_batch(labels, mesh))
   assert step._cache_size() == 1
-  assert np.isfinite(float(metrics["total"])) and int(state.step) == 3
+  assert np.isfinite(float(metrics["total"])) and int(state.step) == 3 and float(metrics["finite"]) == 1.0
+  # A corrupted optimizer state: the step's one flag goes down (same program, no new compile).
+  poisoned = state.replace(opt_state=jax.tree.map(
+      lambda x: x * np.nan if np.issubdtype(x.dtype, np.floating) else x, state.opt_state))
+  inputs, labels = batches(3)
+  _, metrics = step(poisoned, shard_batch(inputs, mesh), shard_batch(labels, mesh))
+  assert float(metrics["finite"]) == 0.0 and step._cache_size() == 1
 
 
 def test_resume_with_a_different_model_is_refused(config, tmp_path):
