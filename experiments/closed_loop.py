@@ -19,7 +19,25 @@ import time
 
 
 def _floats(text: str) -> list[float]:
-  return [float(x) for x in text.split(",") if x.strip()]
+  values = [float(x) for x in text.split(",") if x.strip()]
+  if not values:
+    raise argparse.ArgumentTypeError("needs at least one value, e.g. 0 or 0,0.25,0.5")
+  return values
+
+
+def _mask_ratios(text: str) -> list[float]:
+  ratios = _floats(text)
+  bad = [r for r in ratios if not 0.0 <= r < 1.0]
+  if bad:
+    raise argparse.ArgumentTypeError(f"ratios must be in [0, 1), got {bad}")
+  return ratios
+
+
+def _positive(text: str) -> int:
+  value = int(text)
+  if value < 1:
+    raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+  return value
 
 
 def _ints(text: str) -> list[int]:
@@ -38,8 +56,8 @@ def main(argv=None) -> dict:
                       help="only this agent (default: the expert, plus the model when --checkpoint is given)")
   parser.add_argument("--suite", choices=sorted(SUITES), default="smoke")
   parser.add_argument("--world", choices=("cpu", "paper", "tiny"), default="cpu")
-  parser.add_argument("--mask_ratios", type=_floats, default=[0.0], help="model sensor-damage ratios, e.g. 0,0.25,0.5,0.75")
-  parser.add_argument("--repeats", type=int, default=1)
+  parser.add_argument("--mask_ratios", type=_mask_ratios, default=[0.0], help="model sensor-damage ratios, e.g. 0,0.25,0.5,0.75")
+  parser.add_argument("--repeats", type=_positive, default=1)
   parser.add_argument("--out_dir", default=None)
   parser.add_argument("--gif_routes", type=_ints, default=[0], help="suite route indices to render as GIFs (default 0; \"\" for none)")
   parser.add_argument("--quiet", action="store_true")
@@ -70,4 +88,8 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-  main()
+  import sys
+
+  from mfjax.train.cli import one_line_errors
+
+  sys.exit(one_line_errors(main, "python -m experiments.closed_loop"))

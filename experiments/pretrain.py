@@ -6,7 +6,9 @@
 See `python -m experiments.pretrain --help` and mfjax/train/cli.py.
 """
 
-from mfjax.train.cli import main
+import sys
+
+from mfjax.train.cli import run
 
 if __name__ == "__main__":
-  main("pretrain", prog="python -m experiments.pretrain")
+  sys.exit(run("pretrain", prog="python -m experiments.pretrain"))

@@ -67,4 +67,8 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-  main()
+  import sys
+
+  from mfjax.train.cli import one_line_errors
+
+  sys.exit(one_line_errors(main, "python -m experiments.record_dataset"))

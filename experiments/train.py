@@ -6,7 +6,9 @@
 See `python -m experiments.train --help` and mfjax/train/cli.py.
 """
 
-from mfjax.train.cli import main
+import sys
+
+from mfjax.train.cli import run
 
 if __name__ == "__main__":
-  main("imitation", prog="python -m experiments.train")
+  sys.exit(run("imitation", prog="python -m experiments.train"))

@@ -15,3 +15,7 @@ Subpackages:
 """
 
 __version__ = "0.1.0"
+
+from mfjax import quiet_imports as _quiet_imports
+
+_quiet_imports.install()  # no "Failed to import warp" lines from brax's optional backend

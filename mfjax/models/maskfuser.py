@@ -67,7 +67,17 @@ def polar_grids(config: Config) -> tuple[polar_ops.PolarGrid, polar_ops.PolarGri
 
 
 def check_inputs(inputs: SensorInput, config: Config) -> None:
-  """Raises ValueError naming the field when shapes or dtypes do not fit `config` (trace-time)."""
+  """Raises ValueError naming the field when shapes or dtypes do not fit `config` (trace-time).
+
+  Concrete (not traced) inputs are also checked by value: images and BEV
+  histograms must lie in [0, 1] (not 0-255) and target points be finite.
+  Inside `jit` only shapes and dtypes can be checked; a non-finite target
+  point then gives NaN waypoints instead of plausible ones (see __call__).
+  """
+  for name in ("image", "target_point"):
+    value = getattr(inputs, name, None)
+    if value is None or not hasattr(value, "shape"):
+      raise ValueError(f"inputs.{name} is missing or not an array (got {type(value).__name__})")
   b = inputs.image.shape[0]
   cam, lid = config.camera, config.lidar
   expected = {"image": (b, cam.height, cam.width, 3), "target_point": (b, 2)}
@@ -87,6 +97,28 @@ def check_inputs(inputs: SensorInput, config: Config) -> None:
       raise ValueError(f"inputs.{name} has shape {tuple(value.shape)}, expected {shape} for config {config.name!r}")
     if not jnp.issubdtype(value.dtype, jnp.floating):
       raise ValueError(f"inputs.{name} must be floating point, got {value.dtype}")
+  _check_values(inputs)
+
+
+def nan_without_target(waypoints: jax.Array, target_point: jax.Array) -> jax.Array:
+  """[B, T, 2] waypoints, NaN for every sample whose [B, 2] target point is not finite (no silent plausible path)."""
+  finite = jnp.all(jnp.isfinite(target_point), axis=-1)  # [B]
+  return jnp.where(finite[:, None, None], waypoints, jnp.nan)
+
+
+def _check_values(inputs: SensorInput) -> None:
+  """Value checks of concrete inputs (skipped for tracers, which have no values yet)."""
+
+  for name, unit in (("image", "[0, 1]"), ("lidar_bev", "[0, 1]"), ("target_point", "finite")):
+    value = getattr(inputs, name)
+    if value is None or isinstance(value, jax.core.Tracer):
+      continue
+    value = np.asarray(value)
+    if not np.all(np.isfinite(value)):
+      raise ValueError(f"inputs.{name} holds NaN or inf")
+    if unit == "[0, 1]" and value.size and (value.min() < 0.0 or value.max() > 1.0):
+      hint = " (an image in 0-255? divide by 255)" if name == "image" and value.max() > 1.0 else ""
+      raise ValueError(f"inputs.{name} holds values in [{value.min():g}, {value.max():g}], expected [0, 1]{hint}")
 
 
 def reconstruction_targets(inputs: SensorInput, config: Config) -> tuple[jax.Array, Optional[jax.Array]]:
@@ -174,6 +206,13 @@ class MaskFuser(nn.Module):
     check_inputs(inputs, cfg)
     if not 0.0 <= mask_ratio < 1.0:
       raise ValueError(f"mask_ratio must be in [0, 1), got {mask_ratio}")
+    if mask_ratio > 0.0 and m.late_fusion != "cnn":
+      (ih, iw), (bh, bw) = token_grids(cfg)
+      lengths = [ih * iw + bh * bw] if m.late_fusion == "vit_shared" else [ih * iw, bh * bw]
+      for length in lengths:
+        if int(length * (1.0 - mask_ratio)) == 0:
+          raise ValueError(f"mask_ratio={mask_ratio} keeps int({length} * (1 - {mask_ratio})) = 0 of {length} "
+                           "tokens: nothing would be visible to the encoder; use a smaller ratio")
     if m.late_fusion == "cnn" and (mask_ratio > 0.0 or reconstruct):
       raise ValueError("token masking and reconstruction need a ViT late fusion; model.late_fusion is 'cnn'")
     b = inputs.batch_size
@@ -204,6 +243,7 @@ class MaskFuser(nn.Module):
       waypoints = WaypointGRU(m.num_waypoints, m.waypoint_hidden, m.waypoint_token_dim, dtype=dtype, name="waypoint_head")(
           fused[:, None], inputs.target_point
       )
+      waypoints = nan_without_target(waypoints, inputs.target_point)
       heads = self._perception_heads(image, lidar)
       return Predictions(waypoints=waypoints, **heads), aux
 
@@ -232,6 +272,7 @@ class MaskFuser(nn.Module):
     waypoints = WaypointGRU(m.num_waypoints, m.waypoint_hidden, m.waypoint_token_dim, dtype=dtype, name="waypoint_head")(
         encoded, inputs.target_point
     )  # [B, T, 2]
+    waypoints = nan_without_target(waypoints, inputs.target_point)
 
     head_tokens = encoded
     reconstruction = {}

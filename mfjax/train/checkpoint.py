@@ -332,6 +332,15 @@ def _restore_state(run_dir: str, abstract_state: Any, step: Optional[int]) -> tu
   return restored["state"], int(chosen)
 
 
+def check_init_from(run_dir: str, config: Config, step: Optional[int] = None) -> None:
+  """Raises CheckpointMismatchError naming every camera/lidar/model field in which run_dir's network differs."""
+  saved, _, _ = run_info(run_dir, step)
+  changed = config_differences(config_to_dict(saved), config_to_dict(config), MODEL_SECTIONS)
+  if changed:
+    raise CheckpointMismatchError(
+        f"--init_from {run_dir}: its network differs from this run's in: {'; '.join(changed)} (saved -> this run)")
+
+
 def restore_params(run_dir: str, abstract_state: Any, step: Optional[int] = None, config: Optional[Config] = None) -> Any:
   """Params of a saved run (for `--init_from`), restored into the structure of `abstract_state`.
 
@@ -340,11 +349,7 @@ def restore_params(run_dir: str, abstract_state: Any, step: Optional[int] = None
   parameter-tree mismatch.
   """
   if config is not None:
-    saved, _, _ = run_info(run_dir, step)
-    changed = config_differences(config_to_dict(saved), config_to_dict(config), MODEL_SECTIONS)
-    if changed:
-      raise CheckpointMismatchError(
-          f"--init_from {run_dir}: its network differs from this run's in: {'; '.join(changed)} (saved -> this run)")
+    check_init_from(run_dir, config, step)
   return _restore_state(run_dir, abstract_state, step)[0].params
 
 

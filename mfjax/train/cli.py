@@ -9,7 +9,12 @@
 A run directory (`--out_dir`, default runs/<config>_<variant>_<stage>) gets
 config.json, checkpoints/, metrics.jsonl and loss_curves.png. An existing
 run is never overwritten: continue it with `--resume` or choose another
-directory.
+directory. One run at a time may use a directory (RUN/run.lock).
+
+Exit codes: 0 done; 1 a run directory, checkpoint or dataset problem; 2 a bad
+argument or config field; 3 a non-finite loss or update (nothing non-finite
+is saved); 130 / 143 stopped by Ctrl-C / SIGTERM after a final checkpoint.
+Errors print one line.
 """
 
 from __future__ import annotations
@@ -18,7 +23,10 @@ import argparse
 import os
 from typing import Optional, Sequence
 
-from mfjax.configs import PRESETS, VARIANTS, get_config
+import sys
+from collections.abc import Callable
+
+from mfjax.configs import PRESETS, VARIANTS, ConfigError, get_config
 from mfjax.train.step import Stage
 
 STAGE_TEXT = {
@@ -27,6 +35,13 @@ STAGE_TEXT = {
     "imitation": "Stage 2: driving imitation: waypoint L1 plus the auxiliary losses, from --init_from (a pretraining "
                  "run) or from scratch for baselines.",
 }
+
+
+def _positive_int(text: str) -> int:
+  value = int(text)
+  if value < 1:
+    raise argparse.ArgumentTypeError(f"must be >= 1, got {value} (leave it out for all devices)")
+  return value
 
 
 def build_parser(stage: Stage, prog: Optional[str] = None) -> argparse.ArgumentParser:
@@ -42,7 +57,7 @@ def build_parser(stage: Stage, prog: Optional[str] = None) -> argparse.ArgumentP
   if stage == "imitation":
     parser.add_argument("--init_from", help="a pretraining run directory whose parameters start this run")
   parser.add_argument("--dataset", help="train on recorded shards in this directory instead of in-loop rollouts")
-  parser.add_argument("--devices", type=int, help="devices on the 'data' axis (default all)")
+  parser.add_argument("--devices", type=_positive_int, help="devices on the 'data' axis (default all)")
   parser.add_argument("--no_progress", action="store_true", help="no progress bar")
   return parser
 
@@ -56,9 +71,21 @@ def main(stage: Stage, argv: Optional[Sequence[str]] = None, prog: Optional[str]
   overrides = list(args.set) + ([f"train.steps={args.steps}"] if args.steps is not None else [])
   config = get_config(args.config, args.variant, overrides)  # ConfigError names a bad field before anything is written
   out_dir = args.out_dir or os.path.join("runs", f"{args.config}_{args.variant}_{stage}")
+  if args.resume and not os.path.isdir(out_dir):
+    raise FileNotFoundError(f"--resume: {out_dir} does not exist; drop --resume to start a new run there")
+  if args.dataset is None:
+    from mfjax.sim.config import WORLD_PRESETS
+
+    if config.rollout.world not in WORLD_PRESETS:
+      raise ConfigError(f"rollout.world={config.rollout.world!r} is not a world preset; choose one of "
+                        f"{sorted(WORLD_PRESETS)}")
   init_from = getattr(args, "init_from", None)
-  if init_from is not None and not os.path.isdir(os.path.join(init_from, "checkpoints")):
-    raise FileNotFoundError(f"--init_from {init_from}: no checkpoints/ there (expected a training run directory)")
+  if init_from is not None:
+    if not os.path.isdir(os.path.join(init_from, "checkpoints")):
+      raise FileNotFoundError(f"--init_from {init_from}: no checkpoints/ there (expected a training run directory)")
+    from mfjax.train.checkpoint import check_init_from
+
+    check_init_from(init_from, config)
   batch_fn = None
   if args.dataset is not None:
     from mfjax.train.dataset import ShardDataset
@@ -73,3 +100,46 @@ def main(stage: Stage, argv: Optional[Sequence[str]] = None, prog: Optional[str]
   picture = plot_loss_curves(os.path.join(out_dir, "metrics.jsonl"), os.path.join(out_dir, "loss_curves.png"))
   print(f"{stage}: {int(state.step)} steps in {out_dir}; loss curves in {picture}")
   return out_dir
+
+
+def exit_code(error: BaseException) -> int:
+  """The process exit code of an error that ends a command (see the module docstring)."""
+  from mfjax.train.stops import NonFiniteError, TrainingInterrupted
+
+  if isinstance(error, TrainingInterrupted):
+    return error.exit_code
+  if isinstance(error, KeyboardInterrupt):
+    return 130
+  if isinstance(error, NonFiniteError):
+    return NonFiniteError.exit_code
+  if isinstance(error, ConfigError):
+    return 2
+  return 1
+
+
+def one_line_errors(command: Callable[[], object], prog: str) -> int:
+  """Runs `command()`; the errors a user can cause print one line on stderr and give an exit code, not a traceback.
+
+  Other exceptions (bugs) keep their traceback.
+  """
+  from mfjax.train.checkpoint import CheckpointMismatchError
+  from mfjax.train.dataset import DatasetError
+  from mfjax.train.integrity import IntegrityError
+  from mfjax.train.run_lock import RunLockedError
+  from mfjax.train.stops import NonFiniteError, TrainingInterrupted
+
+  expected = (ConfigError, CheckpointMismatchError, DatasetError, IntegrityError, RunLockedError, NonFiniteError,
+              TrainingInterrupted, FileNotFoundError, FileExistsError, KeyboardInterrupt)
+  try:
+    command()
+  except expected as error:
+    text = str(error).splitlines()[0] if str(error) else type(error).__name__
+    kind = "stopped" if isinstance(error, (TrainingInterrupted, KeyboardInterrupt)) else "error"
+    print(f"{prog}: {kind}: {text}", file=sys.stderr)
+    return exit_code(error)
+  return 0
+
+
+def run(stage: Stage, argv: Optional[Sequence[str]] = None, prog: Optional[str] = None) -> int:
+  """`main` for the command line: returns the exit code (errors as one line, see `one_line_errors`)."""
+  return one_line_errors(lambda: main(stage, argv, prog), prog or f"mfjax {stage}")

@@ -39,7 +39,7 @@ from tqdm.auto import tqdm
 
 from mfjax.configs import Config, TrainConfig
 from mfjax.models import MaskFuser
-from mfjax.train.checkpoint import Checkpointer, restore_params
+from mfjax.train.checkpoint import Checkpointer, check_init_from, restore_params
 from mfjax.train.metrics import MetricsWriter
 from mfjax.train.optimizer import make_optimizer
 from mfjax.train.parallel import check_divisible, data_mesh, parallel_update, replicate, shard_batch
@@ -154,27 +154,30 @@ def run_training(
   mesh = data_mesh(num_devices)
   check_divisible(train.batch_size, mesh.devices.size)
   in_loop = batch_fn is None
+  if in_loop and mode != "shard_map":
+    raise ValueError("in-loop rollouts run under shard_map; mode='pmap' is for batch_fn (offline) data")
   if in_loop:
-    if mode != "shard_map":
-      raise ValueError("in-loop rollouts run under shard_map; mode='pmap' is for batch_fn (offline) data")
     per_call = config.rollout.updates_per_iteration
     for name, value in (("train.steps", train.steps), ("stop_at", stop_at)):
       if value is not None and value % per_call:
         raise ValueError(f"{name}={value} must be a multiple of rollout.updates_per_iteration={per_call}")
-    from mfjax.synthetic import random_batch
-
-    example = random_batch(jax.random.key(0), config, train.batch_size)[0]
-  else:
-    example, _ = batch_fn(0)
-    if example.batch_size != train.batch_size:
-      raise ValueError(f"batch_fn gives batches of {example.batch_size}, train.batch_size is {train.batch_size}")
-  checkpointer = Checkpointer(run_dir, config, resume=resume, stage=stage)
+  if init_from is not None:
+    check_init_from(init_from, config)  # names differing config fields before anything is compiled
+  checkpointer = Checkpointer(run_dir, config, resume=resume, stage=stage)  # the lock, held until the end
   try:
+    if in_loop:
+      from mfjax.synthetic import random_batch
+
+      example = random_batch(jax.random.key(0), config, train.batch_size)[0]
+    else:
+      example, _ = batch_fn(0)
+      if example.batch_size != train.batch_size:
+        raise ValueError(f"batch_fn gives batches of {example.batch_size}, train.batch_size is {train.batch_size}")
     model = MaskFuser(config)
     optimizer = make_optimizer(config.optimizer, train.steps)
     state = jax.jit(lambda x: create_train_state(model, optimizer, x, train.seed))(example)
     if init_from is not None:
-      state = state.replace(params=restore_params(init_from, state, config=config))
+      state = state.replace(params=restore_params(init_from, state))
       state = state.replace(opt_state=optimizer.init(state.params))
     update = make_update_fn(model, optimizer, stage, axis_name="data")
     source: Any = (_RolloutSource(state, update, mesh, config) if in_loop
