@@ -26,10 +26,18 @@ def maybe_initialize_distributed() -> bool:
   JAX_PROCESS_ID) or run under a cluster JAX detects (SLURM, ...). Returns
   whether it initialised. Call it before any other JAX call.
   """
-  if os.environ.get("JAX_COORDINATOR_ADDRESS") or int(os.environ.get("JAX_NUM_PROCESSES", "1")) > 1:
-    jax.distributed.initialize()
-    return True
-  return False
+  address = os.environ.get("JAX_COORDINATOR_ADDRESS")
+  count = os.environ.get("JAX_NUM_PROCESSES")
+  if not address and int(count or "1") <= 1:
+    return False
+  kwargs = {}
+  if address:  # plain env vars: all three are needed (jax reads only the address itself)
+    missing = [name for name in ("JAX_NUM_PROCESSES", "JAX_PROCESS_ID") if name not in os.environ]
+    if missing:
+      raise ValueError(f"JAX_COORDINATOR_ADDRESS is set but {' and '.join(missing)} is not")
+    kwargs = dict(coordinator_address=address, num_processes=int(count), process_id=int(os.environ["JAX_PROCESS_ID"]))
+  jax.distributed.initialize(**kwargs)  # without the address: a cluster jax detects (SLURM, ...)
+  return True
 
 
 def data_mesh(num_devices: Optional[int] = None) -> Mesh:
