@@ -164,7 +164,12 @@ class Checkpointer:
     self.config, self.stage = config, stage
     if resume and not os.path.isdir(self.run_dir):
       raise FileNotFoundError(f"--resume: {self.run_dir} does not exist; drop --resume to start a new run there")
-    self.lock = RunLock(self.run_dir).acquire()
+    # Multi-host: every process saves through orbax, but only process 0 owns the lock and writes
+    # config.json, the checksums and the moves of broken steps (a shared run directory is assumed).
+    self.primary = jax.process_index() == 0
+    self.lock = RunLock(self.run_dir)
+    if self.primary:
+      self.lock.acquire()
     try:
       self._open(resume, async_save)
     except BaseException:
@@ -181,7 +186,7 @@ class Checkpointer:
     self.resume_step = None
     if resume:
       step, broken = latest_complete_step(self.directory)
-      for bad, why in broken:  # the writer moves incomplete steps aside so that new saves can use their numbers
+      for bad, why in (broken if self.primary else []):  # the writer moves incomplete steps aside so that new saves can use their numbers
         aside = os.path.join(self.run_dir, "broken_checkpoints", f"{bad}.{time.strftime('%Y%m%dT%H%M%S')}")
         os.makedirs(os.path.dirname(aside), exist_ok=True)
         shutil.move(os.path.join(self.directory, str(bad)), aside)
@@ -208,7 +213,7 @@ class Checkpointer:
         warnings.warn(f"--resume: {self.run_dir} holds no complete checkpoint; starting the run from step 0",
                       stacklevel=3)
       self.resume_step = step
-    if self.resume_step is None:
+    if self.resume_step is None and self.primary:
       os.makedirs(self.run_dir, exist_ok=True)
       write_json_atomic(config_path, current)  # a fresh start: replaces a config.json left by a run with no checkpoint
     options = ocp.CheckpointManagerOptions(
@@ -240,7 +245,7 @@ class Checkpointer:
     if not getattr(self, "_pending", None):
       return
     self.manager.wait_until_finished()
-    for step in self._pending:
+    for step in self._pending if self.primary else []:
       step_dir = os.path.join(self.directory, str(step))
       if os.path.isdir(step_dir):
         write_checksums(step_dir)
