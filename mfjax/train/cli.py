@@ -74,11 +74,9 @@ def main(stage: Stage, argv: Optional[Sequence[str]] = None, prog: Optional[str]
   if args.resume and not os.path.isdir(out_dir):
     raise FileNotFoundError(f"--resume: {out_dir} does not exist; drop --resume to start a new run there")
   if args.dataset is None:
-    from mfjax.sim.config import WORLD_PRESETS
+    from mfjax.train.loop import check_world
 
-    if config.rollout.world not in WORLD_PRESETS:
-      raise ConfigError(f"rollout.world={config.rollout.world!r} is not a world preset; choose one of "
-                        f"{sorted(WORLD_PRESETS)}")
+    check_world(config)
   init_from = getattr(args, "init_from", None)
   if init_from is not None:
     if not os.path.isdir(os.path.join(init_from, "checkpoints")):

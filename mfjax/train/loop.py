@@ -37,7 +37,7 @@ from typing import Any, Literal, Optional
 import jax
 from tqdm.auto import tqdm
 
-from mfjax.configs import Config, TrainConfig
+from mfjax.configs import Config, ConfigError, TrainConfig
 from mfjax.models import MaskFuser
 from mfjax.train.checkpoint import Checkpointer, check_init_from, restore_params
 from mfjax.train.metrics import MetricsWriter
@@ -128,6 +128,15 @@ def _crossed(before: int, after: int, every: int) -> bool:
   return after // every > before // every
 
 
+def check_world(config: Config) -> None:
+  """Raises ConfigError when rollout.world names no world preset (before anything is written or compiled)."""
+  from mfjax.sim.config import WORLD_PRESETS
+
+  if config.rollout.world not in WORLD_PRESETS:
+    raise ConfigError(f"rollout.world={config.rollout.world!r} is not a world preset; choose one of "
+                      f"{sorted(WORLD_PRESETS)}")
+
+
 def run_training(
     config: Config,
     stage: Stage,
@@ -157,6 +166,7 @@ def run_training(
   if in_loop and mode != "shard_map":
     raise ValueError("in-loop rollouts run under shard_map; mode='pmap' is for batch_fn (offline) data")
   if in_loop:
+    check_world(config)
     per_call = config.rollout.updates_per_iteration
     for name, value in (("train.steps", train.steps), ("stop_at", stop_at)):
       if value is not None and value % per_call:

@@ -90,3 +90,12 @@ def test_importing_the_world_prints_no_optional_backend_noise():
                        text=True, timeout=120)
   assert out.returncode == 0, out.stderr
   assert "Failed to import" not in out.stdout + out.stderr
+
+
+def test_run_training_refuses_an_unknown_world_before_writing(tmp_path):
+  from mfjax.configs import ConfigError
+  from mfjax.train.loop import run_training
+
+  with pytest.raises(ConfigError, match="rollout.world='nope'"):
+    run_training(get_config("tiny", overrides=["rollout.world=nope"]), "pretrain", str(tmp_path / "run"))
+  assert not (tmp_path / "run").exists()

@@ -11,7 +11,6 @@ import signal
 import flax.struct
 import jax
 import jax.numpy as jnp
-import numpy as np
 import pytest
 
 from mfjax.configs import ConfigError, get_config
