@@ -226,7 +226,7 @@ def train_loop(source: Any, checkpointer: Checkpointer, writer: MetricsWriter, t
         bar.update(source.steps_per_call)
         log = _crossed(before, done, train.log_every) or done >= last
         save = _crossed(before, done, train.checkpoint_every) or done >= last
-        stop = stops.signum is not None
+        stop = stops.signum is not None and done < last  # a signal during the last step: the run is done anyway
         if not (log or save or stop):
           continue
         fetched, history = jax.device_get(history), []
