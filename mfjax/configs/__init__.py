@@ -13,7 +13,7 @@ from mfjax.configs.base import (
     config_from_dict,
 )
 from mfjax.configs.overrides import apply_overrides
-from mfjax.configs.presets import PRESETS, VARIANTS, get_config
+from mfjax.configs.presets import PRESETS, VARIANT_ROWS, VARIANTS, get_config
 
 __all__ = [
     "CameraConfig",
@@ -27,6 +27,7 @@ __all__ = [
     "RolloutConfig",
     "TrainConfig",
     "VARIANTS",
+    "VARIANT_ROWS",
     "apply_overrides",
     "config_from_dict",
     "get_config",

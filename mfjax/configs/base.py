@@ -105,8 +105,18 @@ class LidarConfig:
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
-  """Sizes and switches of the MaskFuser network (paper Sec. III)."""
+  """Sizes and switches of the MaskFuser network (paper Sec. III) and of its baselines.
 
+  `architecture` picks the network `mfjax.models.build_model` builds:
+  'maskfuser' (two RegNet stages, early fusion after each, unified tokens and
+  a late-fusion encoder) or 'transfuser' (TransFuser 2022: all four RegNet
+  stages, `early_fusion` after each of them, pooled-sum late fusion,
+  `late_fusion` must be 'cnn'). For 'transfuser', `early_fusion='plain'` is
+  TransFuser's own GPT fusion (`gpt_*` fields), 'mbt' puts MBT between every
+  CNN block and 'none' is Late TransFuser.
+  """
+
+  architecture: Literal["maskfuser", "transfuser"] = "maskfuser"
   # Modalities: 'camera_lidar' is MaskFuser; 'camera' the image-only variant, whose
   # LiDAR branch reads a fixed coordinate grid instead of LiDAR (Latent TransFuser).
   modalities: Literal["camera_lidar", "camera"] = "camera_lidar"
@@ -136,12 +146,27 @@ class ModelConfig:
   plain_layers: int = 1  # TransFuser-style attention layers per stage
   plain_image_anchors: tuple[int, int] = (5, 22)  # pooled image grid for 'plain'
   plain_bev_anchors: tuple[int, int] = (8, 8)  # pooled BEV grid for 'plain'
+  # The 4-stage TransFuser trunk (architecture='transfuser'): RegNetY-3.2GF stages 3 and 4
+  # after `stage_widths` / `stage_depths`, and its fusion after each stage.
+  deep_stage_widths: tuple[int, int] = (576, 1512)  # channels after stage 3 and 4
+  deep_stage_depths: tuple[int, int] = (13, 1)  # blocks per stage
+  gpt_layers: int = 4  # TransFuser's n_layer (train.py default) per fusion stage
+  gpt_heads: int = 4  # n_head
+  gpt_dropout: float = 0.1  # embd/attn/resid pdrop; active only with a 'dropout' rng
+  gpt_image_anchors: tuple[int, int] = (5, 22)  # img_vert/horz_anchors
+  gpt_bev_anchors: tuple[int, int] = (8, 8)  # lidar_vert/horz_anchors
+  deep_mbt_depth_fractions: tuple[tuple[float, float], tuple[float, float]] = ((0.0, 0.95), (0.0, 0.95))  # stages 3, 4
+  deep_mbt_depth_bins: tuple[int, int] = (15, 8)  # polar depth bins at stages 3 and 4
+  target_point_channel: bool = True  # TransFuser draws the target point into the LiDAR input (3rd channel)
+  join_widths: tuple[int, ...] = (256, 128, 64)  # TransFuser's `join` MLP; the last is the GRU hidden size
   # Late fusion.
-  late_fusion: Literal["cnn", "vit_separate", "vit_shared"] = "vit_shared"
+  # 'swin_separate': one shifted-window encoder per modality over its token grid (paper Table III).
+  late_fusion: Literal["cnn", "vit_separate", "vit_shared", "swin_separate"] = "vit_shared"
   patch_size: int = 4  # feature-map cells per token side
   token_dim: int = 512
   vit_layers: int = 4
   vit_heads: int = 4
+  swin_window: int = 4  # token cells per window side of the Swin late fusion (shift = window // 2)
   mlp_ratio: float = 4.0
   decoder_dim: int = 512  # MAE decoder width
   decoder_layers: int = 4
@@ -160,11 +185,28 @@ class ModelConfig:
 
   def validate(self) -> None:
     _check(self.modalities in ("camera_lidar", "camera"), f"model.modalities must be 'camera_lidar' or 'camera', got {self.modalities!r}")
+    _check(self.architecture in ("maskfuser", "transfuser"),
+           f"model.architecture must be 'maskfuser' or 'transfuser', got {self.architecture!r}")
     _check(self.early_fusion in ("none", "plain", "mbt"), f"model.early_fusion must be none|plain|mbt, got {self.early_fusion!r}")
     _check(
-        self.late_fusion in ("cnn", "vit_separate", "vit_shared"),
-        f"model.late_fusion must be cnn|vit_separate|vit_shared, got {self.late_fusion!r}",
+        self.late_fusion in ("cnn", "vit_separate", "vit_shared", "swin_separate"),
+        f"model.late_fusion must be cnn|vit_separate|vit_shared|swin_separate, got {self.late_fusion!r}",
     )
+    if self.architecture == "transfuser":
+      _check(self.late_fusion == "cnn",
+             f"model.architecture='transfuser' pools and sums its final maps: model.late_fusion must be 'cnn', got {self.late_fusion!r}")
+      for width in self.deep_stage_widths:
+        _check(width % self.group_width == 0, f"model.group_width={self.group_width} does not divide deep stage width {width}")
+        _check(width % self.norm_groups == 0, f"model.norm_groups={self.norm_groups} does not divide deep stage width {width}")
+      for width in (*self.stage_widths, *self.deep_stage_widths):
+        _check(width % self.gpt_heads == 0, f"model.gpt_heads={self.gpt_heads} does not divide stage width {width}")
+      _check(min(self.deep_stage_depths) > 0, f"model.deep_stage_depths must be > 0, got {self.deep_stage_depths}")
+      _check(self.gpt_layers > 0, f"model.gpt_layers must be > 0, got {self.gpt_layers}")
+      _check(0.0 <= self.gpt_dropout < 1.0, f"model.gpt_dropout must be in [0, 1), got {self.gpt_dropout}")
+      _check(len(self.join_widths) > 0 and min(self.join_widths) > 0, f"model.join_widths must be positive widths, got {self.join_widths}")
+      for lo, hi in self.deep_mbt_depth_fractions:
+        _check(0.0 <= lo < hi <= 1.0, f"model.deep_mbt_depth_fractions must be increasing in [0, 1], got {self.deep_mbt_depth_fractions}")
+    _check(self.swin_window > 0, f"model.swin_window must be > 0, got {self.swin_window}")
     for name in ("token_dim", "mbt_dim", "decoder_dim"):
       heads = {"token_dim": self.vit_heads, "mbt_dim": self.mbt_heads, "decoder_dim": self.decoder_heads}[name]
       _check(getattr(self, name) % heads == 0, f"model.{name}={getattr(self, name)} is not divisible by its {heads} heads")
@@ -322,6 +364,24 @@ class Config:
           grid == 0 or (grid > 0 and cells % grid == 0),
           f"model.mbt_fusion_grid[{stage}]={grid} must be 0 or divide the stage's BEV size {cells}",
       )
+    if m.architecture == "transfuser":
+      stride = 32  # stem and four stride-2 stages
+      _check(cam.height % stride == 0 and cam.width % stride == 0 and lid.bev_size % stride == 0,
+             f"model.architecture='transfuser' needs camera {cam.height}x{cam.width} and lidar.bev_size={lid.bev_size} divisible by 32")
+      (ih, iw), (bh, bw) = m.gpt_image_anchors, m.gpt_bev_anchors
+      _check(
+          (cam.height // stride) % ih == 0 and (cam.width // stride) % iw == 0,
+          f"model.gpt_image_anchors={m.gpt_image_anchors} must divide the stage-4 image map {cam.height // stride}x{cam.width // stride}",
+      )
+      _check(
+          (lid.bev_size // stride) % bh == 0 and (lid.bev_size // stride) % bw == 0,
+          f"model.gpt_bev_anchors={m.gpt_bev_anchors} must divide the stage-4 BEV map {lid.bev_size // stride}",
+      )
+      if m.early_fusion == "mbt":
+        columns = m.mbt_polar_columns[1]  # stages 3 and 4 reuse stage 2's polar columns
+        for stage, stride_s in ((3, 16), (4, 32)):
+          _check(columns % (cam.width // stride_s) == 0,
+                 f"model.mbt_polar_columns[1]={columns} must be a multiple of the stage-{stage} image width {cam.width // stride_s}")
     if m.early_fusion == "mbt":
       max_range = lid.range_m
       _check(

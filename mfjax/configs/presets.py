@@ -47,6 +47,12 @@ CPU = Config(
         mbt_fusion_grid=(16, 0),
         plain_image_anchors=(2, 8),
         plain_bev_anchors=(4, 4),
+        deep_stage_widths=(96, 192),
+        deep_stage_depths=(2, 1),
+        gpt_image_anchors=(2, 8),
+        gpt_bev_anchors=(4, 4),
+        deep_mbt_depth_bins=(8, 4),
+        join_widths=(128, 64, 32),
         token_dim=128,
         vit_layers=4,
         vit_heads=4,
@@ -84,6 +90,13 @@ TINY = Config(
         mbt_fusion_grid=(0, 0),
         plain_image_anchors=(2, 8),
         plain_bev_anchors=(4, 4),
+        deep_stage_widths=(16, 24),
+        deep_stage_depths=(1, 1),
+        gpt_layers=1,
+        gpt_image_anchors=(1, 4),
+        gpt_bev_anchors=(2, 2),
+        deep_mbt_depth_bins=(3, 2),
+        join_widths=(32, 16, 16),
         token_dim=32,
         vit_layers=2,
         vit_heads=2,
@@ -104,18 +117,51 @@ TINY = Config(
 
 PRESETS: dict[str, Config] = {"paper": PAPER, "cpu": CPU, "tiny": TINY}
 
-# The paper's ablation table (Sec. "Ablation Study on Performance") as data.
+# Every row of the paper's Tables I-III as data: overrides on a preset. Table III
+# (ablation) rows are named <early fusion>_<late fusion>; the TransFuser-family
+# rows run the 4-stage network (model.architecture='transfuser').
 VARIANTS: dict[str, tuple[str, ...]] = {
     "maskfuser": (),
-    # TransFuser-like baseline: plain attention between the grids, pooled-sum late fusion.
-    "transfuser": ("model.early_fusion='plain'", "model.late_fusion='cnn'"),
-    "mbt_cnn": ("model.late_fusion='cnn'",),
-    "mbt_vit_separate": ("model.late_fusion='vit_separate'",),
-    "plain_vit_shared": ("model.early_fusion='plain'",),
-    "plain_vit_separate": ("model.early_fusion='plain'", "model.late_fusion='vit_separate'"),
-    "none_vit_separate": ("model.early_fusion='none'", "model.late_fusion='vit_separate'"),
+    # Table I / II: TransFuser 2022 as released (GPT fusion after each of 4 RegNet stages).
+    "transfuser": ("model.architecture='transfuser'", "model.early_fusion='plain'", "model.late_fusion='cnn'"),
+    # Table I: Late TransFuser (no fusion before the pooled sum) and Latent TransFuser (camera only).
+    "late_transfuser": ("model.architecture='transfuser'", "model.early_fusion='none'", "model.late_fusion='cnn'"),
+    "latent_transfuser": ("model.architecture='transfuser'", "model.early_fusion='plain'", "model.late_fusion='cnn'",
+                          "model.modalities='camera'"),
+    # Table III, 'CNN' rows: no tokens, pooled-sum late fusion.
     "none_cnn": ("model.early_fusion='none'", "model.late_fusion='cnn'"),
+    "plain_cnn": ("model.early_fusion='plain'", "model.late_fusion='cnn'"),
+    "mbt_cnn": ("model.architecture='transfuser'", "model.early_fusion='mbt'", "model.late_fusion='cnn'"),  # MBT between every CNN block
+    # Table III, 'Swin' rows: one shifted-window encoder per modality.
+    "none_swin": ("model.early_fusion='none'", "model.late_fusion='swin_separate'"),
+    "plain_swin": ("model.early_fusion='plain'", "model.late_fusion='swin_separate'"),
+    "mbt_swin": ("model.late_fusion='swin_separate'",),
+    # Table III, 'ViT' rows.
+    "none_vit_separate": ("model.early_fusion='none'", "model.late_fusion='vit_separate'"),
+    "plain_vit_separate": ("model.early_fusion='plain'", "model.late_fusion='vit_separate'"),
+    "plain_vit_shared": ("model.early_fusion='plain'",),
+    "mbt_vit_separate": ("model.late_fusion='vit_separate'",),
+    # MaskFuser with the camera only (its LiDAR branch reads a coordinate grid).
     "image_only": ("model.modalities='camera'",),
+}
+
+# Where each variant appears in the paper: table and row label.
+VARIANT_ROWS: dict[str, tuple[str, str]] = {
+    "maskfuser": ("I, II, III", "MaskFuser (MBT, token, share, ViT)"),
+    "transfuser": ("I, II", "TransFuser"),
+    "late_transfuser": ("I", "Late TF"),
+    "latent_transfuser": ("I (image only)", "Latent TransFuser (camera only)"),
+    "none_cnn": ("III", "x / x / x / CNN"),
+    "plain_cnn": ("III", "Plain / x / x / CNN"),
+    "mbt_cnn": ("III", "MBT / x / x / CNN"),
+    "none_swin": ("III", "x / token / x / Swin"),
+    "plain_swin": ("III", "Plain / token / x / Swin"),
+    "mbt_swin": ("III", "MBT / token / x / Swin"),
+    "none_vit_separate": ("III", "x / token / x / ViT"),
+    "plain_vit_separate": ("III", "Plain / token / x / ViT"),
+    "plain_vit_shared": ("III", "Plain / token / share / ViT"),
+    "mbt_vit_separate": ("III", "MBT / token / x / ViT"),
+    "image_only": ("-", "MaskFuser, camera only"),
 }
 
 

@@ -179,15 +179,41 @@ class WaypointGRU(nn.Module):
     x = nn.Dense(self.token_dim, dtype=self.dtype, param_dtype=jnp.float32, name="token_proj")(tokens)  # [B, N, t]
     x = nn.relu(x).reshape(b, -1)  # [B, N*t]
     z = nn.relu(nn.Dense(self.hidden, dtype=self.dtype, param_dtype=jnp.float32, name="to_z")(x))  # [B, hidden]
-    cell = nn.GRUCell(self.hidden, dtype=self.dtype, param_dtype=jnp.float32, name="gru")
-    to_delta = nn.Dense(2, dtype=self.dtype, param_dtype=jnp.float32, name="delta")
-    target_point = target_point.astype(jnp.float32)  # [B, 2]
-    waypoint = jnp.zeros((b, 2), jnp.float32)  # [B, 2]
-    hidden = z
-    waypoints = []
-    for _ in range(self.num_waypoints):
-      step_in = jnp.concatenate([waypoint, target_point], axis=-1)  # [B, 4]
-      hidden, _ = cell(hidden, step_in)  # [B, hidden]
-      waypoint = waypoint + to_delta(hidden).astype(jnp.float32)  # [B, 2]
-      waypoints.append(waypoint)
-    return jnp.stack(waypoints, axis=1)  # [B, T, 2]
+    return _gru_waypoints(z, target_point, self.num_waypoints, self.hidden, self.dtype)
+
+
+def _gru_waypoints(z: jax.Array, target_point: jax.Array, num_waypoints: int, hidden: int, dtype: Dtype) -> jax.Array:
+  """The autoregressive GRU decoder from z [B, hidden]; call inside a compact module (owns 'gru', 'delta')."""
+  cell = nn.GRUCell(hidden, dtype=dtype, param_dtype=jnp.float32, name="gru")
+  to_delta = nn.Dense(2, dtype=dtype, param_dtype=jnp.float32, name="delta")
+  target_point = target_point.astype(jnp.float32)  # [B, 2]
+  waypoint = jnp.zeros((z.shape[0], 2), jnp.float32)  # [B, 2]
+  state = z
+  waypoints = []
+  for _ in range(num_waypoints):
+    step_in = jnp.concatenate([waypoint, target_point], axis=-1)  # [B, 4]
+    state, _ = cell(state, step_in)  # [B, hidden]
+    waypoint = waypoint + to_delta(state).astype(jnp.float32)  # [B, 2]
+    waypoints.append(waypoint)
+  return jnp.stack(waypoints, axis=1)  # [B, T, 2]
+
+
+class JoinGRU(nn.Module):
+  """TransFuser 2022's waypoint decoder: the `join` MLP, then the same GRU as `WaypointGRU`.
+
+  fused [B, F] -> join (Dense -> ReLU for each of `join_widths`, paper
+  512 -> 256 -> 128 -> 64) -> z [B, join_widths[-1]], the GRU's initial
+  hidden state; the GRU steps on [w_{t-1}, target point] and predicts deltas.
+  Returns [B, T, 2] float32 waypoints, m, vehicle frame.
+  """
+
+  num_waypoints: int = 4
+  join_widths: tuple[int, ...] = (256, 128, 64)
+  dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, fused: jax.Array, target_point: jax.Array) -> jax.Array:
+    z = fused
+    for i, width in enumerate(self.join_widths):
+      z = nn.relu(nn.Dense(width, dtype=self.dtype, param_dtype=jnp.float32, name=f"join_{i}")(z))  # [B, width]
+    return _gru_waypoints(z, target_point, self.num_waypoints, self.join_widths[-1], self.dtype)

@@ -9,9 +9,11 @@
                                                                    \\-> heads (when reconstructing)
 
 Early fusion ('none' | 'plain' | 'mbt') and late fusion ('cnn' | 'vit_separate' |
-'vit_shared') are config switches (the paper's ablation table); 'plain' + 'cnn'
-is the TransFuser-like baseline. `modalities='camera'` is the image-only
-variant: its LiDAR branch reads a fixed coordinate grid (Latent TransFuser).
+'vit_shared' | 'swin_separate') are config switches (the paper's ablation
+table, Table III). TransFuser itself, with four stages, is
+`mfjax.models.TransFuser`; `mfjax.models.build_model(config)` picks the
+network of `config.model.architecture`. `modalities='camera'` is the
+image-only variant: its LiDAR branch reads a fixed coordinate grid.
 
 `MaskFuser(config)(inputs, mask_ratio=0.0, reconstruct=False)` returns
 `(Predictions, aux)`. mask_ratio = 0 is the driving mode; mask_ratio > 0 needs
@@ -35,6 +37,7 @@ from mfjax.layers import polar as polar_ops
 from mfjax.layers.mbt import MBTAttention
 from mfjax.layers.patches import patchify
 from mfjax.layers.plain_fusion import PlainFusion
+from mfjax.layers.swin import MaskedSwin
 from mfjax.layers.tokens import PatchEmbed, PositionSegmentEmbedding
 from mfjax.layers.vit import MAEDecoder, MaskedViT
 from mfjax.models.backbone import RegNetStage, Stem, stage_kwargs
@@ -171,6 +174,8 @@ class MaskFuser(nn.Module):
   ) -> tuple[Predictions, dict]:
     cfg, m = self.config, self.config.model
     dtype = jnp.dtype(m.dtype)
+    if m.architecture != "maskfuser":
+      raise ValueError(f"MaskFuser got model.architecture={m.architecture!r}; build it with mfjax.models.build_model(config)")
     check_inputs(inputs, cfg)
     if not 0.0 <= mask_ratio < 1.0:
       raise ValueError(f"mask_ratio must be in [0, 1), got {mask_ratio}")
@@ -219,10 +224,14 @@ class MaskFuser(nn.Module):
     if m.late_fusion == "vit_shared":
       encoded, vit_aux = vit("encoder")(aux["tokens"], mask_ratio, noise_BxL=mask_noise)  # [B, N, D]
       mask, ids_restore, visible = vit_aux["mask"], vit_aux["ids_restore"], vit_aux["visible"]
-    else:  # vit_separate: one ViT per modality, each masked at the same ratio.
+    else:  # vit_separate | swin_separate: one encoder per modality, each masked at the same ratio.
       noise = (None, None) if mask_noise is None else (mask_noise[:, :n_image], mask_noise[:, n_image:])
-      encoded_image, image_aux = vit("image_encoder")(image_tokens, mask_ratio, noise_BxL=noise[0])
-      encoded_bev, bev_aux = vit("bev_encoder")(bev_tokens, mask_ratio, noise_BxL=noise[1])
+      if m.late_fusion == "swin_separate":
+        encoder = lambda name, grid: MaskedSwin(grid, m.vit_layers, m.vit_heads, m.swin_window, m.mlp_ratio, dtype=dtype, name=name)
+      else:
+        encoder = lambda name, grid: vit(name)
+      encoded_image, image_aux = encoder("image_encoder", grids[0])(image_tokens, mask_ratio, noise_BxL=noise[0])
+      encoded_bev, bev_aux = encoder("bev_encoder", grids[1])(bev_tokens, mask_ratio, noise_BxL=noise[1])
       encoded = jnp.concatenate([encoded_image, encoded_bev], axis=1)  # [B, N, D]
       mask = jnp.concatenate([image_aux["mask"], bev_aux["mask"]], axis=1)  # [B, N]
       ids_restore = jnp.concatenate([image_aux["ids_restore"], bev_aux["ids_restore"] + n_image], axis=1)
