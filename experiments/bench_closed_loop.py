@@ -33,12 +33,12 @@ def main(argv=None) -> dict:
   from mfjax.configs import get_config
   from mfjax.eval import get_suite, model_agent, time_split
   from mfjax.eval.closed_loop import worst_case_wall_s
-  from mfjax.models import MaskFuser
+  from mfjax.models import build_model
   from mfjax.synthetic import random_batch
 
   config = get_config(args.config, args.variant)
   inputs, _ = random_batch(jax.random.key(0), config, batch_size=1)
-  params = jax.jit(MaskFuser(config).init)({"params": jax.random.key(1), "masking": jax.random.key(2)}, inputs)
+  params = jax.jit(build_model(config).init)({"params": jax.random.key(1), "masking": jax.random.key(2)}, inputs)
   agent = model_agent(config, params)
   suite = get_suite(args.suite)
   ratios = [float(x) for x in args.mask_ratios.split(",")]

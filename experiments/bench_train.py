@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 from mfjax import benchmarking
 from mfjax.configs import get_config
-from mfjax.models import MaskFuser
+from mfjax.models import build_model
 from mfjax.synthetic import random_batch
 from mfjax.train import create_train_state, data_mesh, make_optimizer, make_update_fn, parallel_update, replicate
 from mfjax.train.driving import DrivingWorld
@@ -36,7 +36,7 @@ from mfjax.train.rollout import make_rollout
 
 def bench_stage(config, stage: str, repeats: int, peak: float, devices=None) -> dict:
   mesh = data_mesh(devices)
-  model = MaskFuser(config)
+  model = build_model(config)
   optimizer = make_optimizer(config.optimizer, config.train.steps)
   batch = config.train.batch_size
   inputs, labels = random_batch(jax.random.key(0), config, batch)

@@ -27,7 +27,7 @@ import numpy as np
 import optax
 
 from mfjax.configs import Config
-from mfjax.models import MaskFuser, num_tokens, polar_grids, token_grids
+from mfjax.models import build_model, num_tokens, polar_grids, token_grids
 from mfjax.objective import objective
 from mfjax.synthetic import random_batch
 from mfjax.train.optimizer import make_optimizer
@@ -41,7 +41,7 @@ def run_model_demo(config: Config, steps: int = 30, batch_size: int = 4, mask_ra
   reconstruct = config.model.late_fusion != "cnn"  # the CNN late fusion has no tokens to mask
   mask_ratio = mask_ratio if reconstruct else 0.0
   os.makedirs(out_dir, exist_ok=True)
-  model = MaskFuser(config)
+  model = build_model(config)
   k_data, k_init, k_mask = jax.random.split(jax.random.key(seed), 3)
   inputs, labels = random_batch(k_data, config, batch_size)
   start = time.perf_counter()

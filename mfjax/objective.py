@@ -1,4 +1,4 @@
-"""The training objective: MaskFuser's forward pass and every loss term in one pure function.
+"""The training objective: the network's forward pass and every loss term in one pure function.
 
     loss, (terms, predictions, aux) = objective(params, model, inputs, labels, rng,
                                                 mask_ratio=0.75, reconstruct=True)
@@ -15,13 +15,14 @@ from typing import Any, Optional
 import jax
 
 from mfjax.losses import total_loss
-from mfjax.models.maskfuser import MaskFuser, reconstruction_targets, token_grids
+from mfjax.models.factory import Model
+from mfjax.models.maskfuser import reconstruction_targets, token_grids
 from mfjax.types import Labels, SensorInput
 
 
 def objective(
     params: Any,
-    model: MaskFuser,
+    model: Model,
     inputs: SensorInput,
     labels: Optional[Labels],
     rng: Optional[jax.Array],
@@ -32,11 +33,14 @@ def objective(
 ) -> tuple[jax.Array, tuple[dict, Any, dict]]:
   """Returns (total loss, (unweighted terms, predictions, aux)); differentiable in `params`.
 
+  `model` is any `mfjax.models.build_model(config)` network. `rng` feeds the
+  'masking' stream and, folded, the 'dropout' stream (TransFuser's GPT
+  dropout; without an rng the networks run deterministically).
   `mask_noise` [B, N], when given, fixes the masks instead of `rng`.
   `axis_name` names the data axis when called per device (loss normalisers
   are then averaged over it, see `mfjax.losses`).
   """
-  rngs = {} if rng is None else {"masking": rng}
+  rngs = {} if rng is None else {"masking": rng, "dropout": jax.random.fold_in(rng, 1)}
   predictions, aux = model.apply(params, inputs, mask_ratio, reconstruct, mask_noise, rngs=rngs)
   targets = masks = None
   if reconstruct:

@@ -1,4 +1,4 @@
-"""The whole network: paper shapes, every ablation variant, input errors, learning on one batch."""
+"""The whole network: paper shapes, input errors, learning on one batch (every variant: tests/test_variants.py)."""
 
 import flax.linen as nn
 import jax
@@ -7,7 +7,7 @@ import numpy as np
 import optax
 import pytest
 
-from mfjax.configs import VARIANTS, get_config
+from mfjax.configs import get_config
 from mfjax.layers import MaskedViT, MBTAttention, PositionSegmentEmbedding, stage_polar_grid
 from mfjax.models import MaskFuser, num_tokens
 from mfjax.objective import objective
@@ -51,26 +51,6 @@ def tiny_batch(tiny_config):
   return random_batch(jax.random.key(0), tiny_config, 2)
 
 
-@pytest.mark.parametrize("variant", sorted(VARIANTS))
-def test_every_variant_runs_and_is_finite(variant, tiny_batch):
-  config = get_config("tiny", variant)
-  model = MaskFuser(config)
-  inputs, labels = tiny_batch
-  masked = config.model.late_fusion != "cnn"
-  ratio = 0.5 if masked else 0.0
-  rngs = {"params": jax.random.key(0), "masking": jax.random.key(1)}
-  params = model.init(rngs, inputs, ratio, masked)
-  loss, (terms, pred, aux) = jax.jit(lambda p: objective(p, model, inputs, labels, jax.random.key(2), ratio, masked))(params)
-  assert np.isfinite(float(loss))
-  for name, value in terms.items():
-    assert np.isfinite(float(value)), name
-  assert ("reconstruction_image" in terms) == masked
-  for value in jax.tree.leaves(pred):
-    assert np.all(np.isfinite(np.asarray(value)))
-  if masked:
-    assert float(aux["mask"].mean()) == pytest.approx(0.5, abs=0.15)
-
-
 def test_driving_mode_is_deterministic_and_needs_no_rng(tiny_config, tiny_batch):
   model = MaskFuser(tiny_config)
   inputs, _ = tiny_batch
@@ -103,7 +83,7 @@ def test_bad_inputs_name_the_problem(tiny_config, tiny_batch):
     model.init(jax.random.key(0), inputs.replace(target_point=jnp.zeros((2, 2), jnp.int32)))
   with pytest.raises(ValueError, match="mask_ratio"):
     model.init(jax.random.key(0), inputs, 1.0)
-  cnn = MaskFuser(get_config("tiny", "transfuser"))
+  cnn = MaskFuser(get_config("tiny", overrides=["model.early_fusion=plain", "model.late_fusion=cnn"]))
   with pytest.raises(ValueError, match="ViT late fusion"):
     cnn.init({"params": jax.random.key(0), "masking": jax.random.key(0)}, inputs, 0.5)
 

@@ -128,10 +128,11 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "late_transfuser": ("model.architecture='transfuser'", "model.early_fusion='none'", "model.late_fusion='cnn'"),
     "latent_transfuser": ("model.architecture='transfuser'", "model.early_fusion='plain'", "model.late_fusion='cnn'",
                           "model.modalities='camera'"),
-    # Table III, 'CNN' rows: no tokens, pooled-sum late fusion.
-    "none_cnn": ("model.early_fusion='none'", "model.late_fusion='cnn'"),
-    "plain_cnn": ("model.early_fusion='plain'", "model.late_fusion='cnn'"),
-    "mbt_cnn": ("model.architecture='transfuser'", "model.early_fusion='mbt'", "model.late_fusion='cnn'"),  # MBT between every CNN block
+    # Table III, 'CNN' rows: no tokens, so the whole 4-stage trunk with fusion between every CNN
+    # block and the pooled sum; x = Late TransFuser, Plain = TransFuser's GPT, MBT = MBT per block.
+    "none_cnn": ("model.architecture='transfuser'", "model.early_fusion='none'", "model.late_fusion='cnn'"),
+    "plain_cnn": ("model.architecture='transfuser'", "model.early_fusion='plain'", "model.late_fusion='cnn'"),
+    "mbt_cnn": ("model.architecture='transfuser'", "model.early_fusion='mbt'", "model.late_fusion='cnn'"),
     # Table III, 'Swin' rows: one shifted-window encoder per modality.
     "none_swin": ("model.early_fusion='none'", "model.late_fusion='swin_separate'"),
     "plain_swin": ("model.early_fusion='plain'", "model.late_fusion='swin_separate'"),
@@ -151,8 +152,8 @@ VARIANT_ROWS: dict[str, tuple[str, str]] = {
     "transfuser": ("I, II", "TransFuser"),
     "late_transfuser": ("I", "Late TF"),
     "latent_transfuser": ("I (image only)", "Latent TransFuser (camera only)"),
-    "none_cnn": ("III", "x / x / x / CNN"),
-    "plain_cnn": ("III", "Plain / x / x / CNN"),
+    "none_cnn": ("III", "x / x / x / CNN (= late_transfuser)"),
+    "plain_cnn": ("III", "Plain / x / x / CNN (= transfuser)"),
     "mbt_cnn": ("III", "MBT / x / x / CNN"),
     "none_swin": ("III", "x / token / x / Swin"),
     "plain_swin": ("III", "Plain / token / x / Swin"),

@@ -20,10 +20,10 @@ is a dict of [B, ...] arrays for GIFs; an agent without a network returns {}.
   on every frame (20 Hz, no sensors; it needs the env built with
   compute_expert=True, which `uses_expert` asks for).
 * `ModelAgent(config)`: any `mfjax.configs` variant, including the baselines
-  `transfuser` and `image_only`. On each decision (every 2nd frame, TransFuser's
+  `transfuser`, `latent_transfuser` and `image_only`. On each decision (every 2nd frame, TransFuser's
   action repeat) it applies episode-mode sensor damage at the route's mask
   ratio (`sensing.damage_patches`, patch side 8 * model.patch_size, key from
-  the route's key). It then runs `MaskFuser(config).apply(params, SensorInput)`
+  the route's key). It then runs `build_model(config).apply(params, SensorInput)`
   in driving mode and keeps the predicted waypoints [T, 2] (vehicle frame,
   x forward, y left). On every frame `mfjax.control.agent_step` turns them into
   controls; the controller itself skips the odd frames (it repeats its stored
@@ -45,7 +45,7 @@ import jax.numpy as jnp
 from mfjax.configs import Config
 from mfjax.control import ControllerConfig, ControllerState, agent_step, init_controller
 from mfjax.eval.sensing import damage_patches
-from mfjax.models import MaskFuser
+from mfjax.models import build_model
 from mfjax.types import SensorInput
 
 FULL_BRAKE = (0.0, 0.0, 1.0)
@@ -172,7 +172,7 @@ class ModelAgent:
   def decide(self, params, state: ModelAgentState, obs: dict) -> tuple[ModelAgentState, dict]:
     """One network call on the batch: obs leaves [B, ...] (keys of `sensing.make_route_sensor_fn`)."""
     inputs, _, _ = self.inputs(state, obs)
-    predictions, _ = MaskFuser(self.config).apply(params, inputs)
+    predictions, _ = build_model(self.config).apply(params, inputs)
     waypoints = predictions.waypoints.astype(jnp.float32)  # [B, T, 2]
     outputs = {
         "image": inputs.image,  # [B, H, W, 3], as the network saw it (damaged)
@@ -192,7 +192,7 @@ class ModelAgent:
 
 
 def model_agent(config: Config, params: Any, controller: ControllerConfig = ControllerConfig(), name: str = "model") -> ModelAgent:
-  """A `ModelAgent` holding `params` (from `mfjax.train.load_run` or `MaskFuser(config).init`)."""
+  """A `ModelAgent` holding `params` (from `mfjax.train.load_run` or `build_model(config).init`)."""
   return ModelAgent(config=config, controller=controller, name=name, params=params)
 
 

@@ -2,7 +2,7 @@
 
   MaskFuser                         the whole network (maskfuser.py)
   TransFuser, target_point_bev      TransFuser 2022 and its per-stage-fusion relatives (transfuser.py)
-  build_model, parameter_count      the network of config.model.architecture, its size (factory.py)
+  build_model, parameter_count, variant_table   the network of a config, its size, every row (factory.py)
   Stem, RegNetStage, RegNetTrunk    CNN trunk pieces (backbone.py)
   LidarEncoder, PointPillars, bev_histogram   LiDAR input encoders (lidar_encoder.py)
   PerceptionDecoder, CenterNetHead, ReconstructionHead, WaypointGRU, JoinGRU   heads (heads.py)
@@ -15,7 +15,7 @@ from mfjax.models.heads import CenterNetHead, JoinGRU, PerceptionDecoder, Recons
 from mfjax.models.lidar_encoder import LidarEncoder, PointPillars, bev_histogram
 from mfjax.models.maskfuser import MaskFuser, check_inputs, num_tokens, polar_grids, reconstruction_targets, token_grids
 from mfjax.models.transfuser import TransFuser, target_point_bev
-from mfjax.models.factory import ARCHITECTURES, Model, build_model, parameter_count
+from mfjax.models.factory import ARCHITECTURES, Model, build_model, parameter_count, variant_table
 
 __all__ = [
     "ARCHITECTURES",
@@ -43,4 +43,5 @@ __all__ = [
     "reconstruction_targets",
     "target_point_bev",
     "token_grids",
+    "variant_table",
 ]

@@ -9,7 +9,8 @@ return `(Predictions, aux)`.
 
 from __future__ import annotations
 
-from typing import Union
+from collections.abc import Sequence
+from typing import Optional, Union
 
 import numpy as np
 
@@ -46,3 +47,26 @@ def parameter_count(config: Config, reconstruct: bool = False) -> int:
   rngs = {"params": jax.random.key(0), "masking": jax.random.key(1)}
   shapes = jax.eval_shape(lambda x: model.init(rngs, x, 0.5 if masked else 0.0, masked), inputs)
   return int(sum(np.prod(leaf.shape) for leaf in jax.tree.leaves(shapes)))
+
+
+def variant_table(preset: str = "paper", variants: Optional[Sequence[str]] = None) -> list[dict]:
+  """One row per variant of `mfjax.configs.VARIANTS`: where the paper reports it, and its size at `preset`.
+
+  Each row: variant, tables (paper tables), row (the row's label there),
+  architecture, early_fusion, late_fusion, modalities, driving_params
+  (the network that drives) and total_params (with the MAE decoder, when
+  the late fusion has tokens). Counted with `jax.eval_shape`, no weights made.
+  """
+  from mfjax.configs import VARIANT_ROWS, VARIANTS, get_config
+
+  rows = []
+  for variant in VARIANTS if variants is None else variants:
+    config = get_config(preset, variant)
+    m = config.model
+    tables, row = VARIANT_ROWS[variant]
+    rows.append(dict(
+        variant=variant, tables=tables, row=row, architecture=m.architecture, early_fusion=m.early_fusion,
+        late_fusion=m.late_fusion, modalities=m.modalities, driving_params=parameter_count(config),
+        total_params=parameter_count(config, reconstruct=True),
+    ))
+  return rows

@@ -135,13 +135,13 @@ def load_config(run_dir: str) -> Config:
 
 def load_run(run_dir: str, step: Optional[int] = None) -> tuple[Config, Any, int]:
   """(config, params, step) of a saved run, e.g. to evaluate it; step None = the latest checkpoint."""
-  from mfjax.models import MaskFuser
+  from mfjax.models import build_model
   from mfjax.synthetic import random_batch
   from mfjax.train.optimizer import make_optimizer
   from mfjax.train.state import create_train_state
 
   config = load_config(run_dir)
-  model, optimizer = MaskFuser(config), make_optimizer(config.optimizer, config.train.steps)
+  model, optimizer = build_model(config), make_optimizer(config.optimizer, config.train.steps)
   abstract = jax.eval_shape(
       lambda: create_train_state(model, optimizer, random_batch(jax.random.key(0), config, 1)[0], 0))
   state, step = _restore_state(run_dir, abstract, step)

@@ -36,7 +36,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from mfjax.configs import Config
 from mfjax.control import ControllerConfig, init_controller, pid_control
-from mfjax.models import MaskFuser
+from mfjax.models import build_model
 from mfjax.sensors import SensorConfig, to_model_batch
 from mfjax.sensors.observe import LABEL_PREFIX, make_sensor_fn
 from mfjax.sim import create_env, get_world_config
@@ -71,7 +71,7 @@ class DrivingWorld:
     self.towns = self.env.unwrapped.towns
     self.sensor_fn = make_sensor_fn(SensorConfig(config), self.world_config)
     self.controller_config = controller
-    self.model = MaskFuser(config)
+    self.model = build_model(config)
 
   # -- the pieces of make_train_iteration ------------------------------------
   def frame_fn(self, env_state) -> tuple[Any, Any]:

@@ -2,10 +2,10 @@
 
     export_driving_model("runs/cpu_imitation", "mfjax/assets/cpu_imitation")   # config.json, params.msgpack, meta.json
     config, params, meta = load_driving_model("mfjax/assets/cpu_imitation")
-    predictions, _ = MaskFuser(config).apply(params, inputs)                      # driving mode
+    predictions, _ = build_model(config).apply(params, inputs)                    # driving mode
 
 Only the parameters the driving forward pass uses are kept (the tree of
-`MaskFuser.init` at mask ratio 0 without reconstruction): the MAE decoder and
+`build_model(config).init` at mask ratio 0 without reconstruction): the MAE decoder and
 reconstruction heads are pretraining-only. The weights stay float32.
 """
 
@@ -29,11 +29,11 @@ EMBEDDED_MODEL = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__
 
 def driving_params(config: Config, params: Any) -> Any:
   """The subtree of `params` that the driving forward pass reads."""
-  from mfjax.models import MaskFuser
+  from mfjax.models import build_model
   from mfjax.synthetic import random_batch
 
   inputs = random_batch(jax.random.key(0), config, 1)[0]
-  shapes = jax.eval_shape(lambda: MaskFuser(config).init({"params": jax.random.key(0)}, inputs))
+  shapes = jax.eval_shape(lambda: build_model(config).init({"params": jax.random.key(0)}, inputs))
 
   def select(template, tree, path):
     if isinstance(template, dict) or hasattr(template, "keys"):

@@ -32,7 +32,7 @@ import jax
 from tqdm.auto import tqdm
 
 from mfjax.configs import Config
-from mfjax.models import MaskFuser
+from mfjax.models import build_model
 from mfjax.train.checkpoint import Checkpointer, restore_params
 from mfjax.train.metrics import MetricsWriter
 from mfjax.train.optimizer import make_optimizer
@@ -158,7 +158,7 @@ def run_training(
     if example.batch_size != train.batch_size:
       raise ValueError(f"batch_fn gives batches of {example.batch_size}, train.batch_size is {train.batch_size}")
   checkpointer = Checkpointer(run_dir, config, resume=resume)
-  model = MaskFuser(config)
+  model = build_model(config)
   optimizer = make_optimizer(config.optimizer, train.steps)
   state = jax.jit(lambda x: create_train_state(model, optimizer, x, train.seed))(example)
   if init_from is not None:

@@ -14,7 +14,7 @@ from mfjax.train.export import export_driving_model, load_driving_model, load_mo
 
 
 def test_a_saved_run_exports_to_a_driving_model_with_the_same_waypoints(tmp_path):
-  config = get_config("tiny", "transfuser")  # a baseline: no MAE decoder at all
+  config = get_config("tiny", overrides=["model.early_fusion=plain", "model.late_fusion=cnn"])  # no MAE decoder at all
   model = MaskFuser(config)
   inputs = random_batch(jax.random.key(0), config, 2)[0]
   state = create_train_state(model, make_optimizer(config.optimizer, 4), inputs, 0)
