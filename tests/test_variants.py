@@ -204,7 +204,7 @@ def test_bad_variant_configs_and_calls_name_the_problem(tiny_config):
 @pytest.fixture(scope="module")
 def fast_compiles():
   """XLA's optimisations off for this module's compiles: they only have to run once."""
-  before = jax.config.jax_disable_most_optimizations
+  before = jax.config.read("jax_disable_most_optimizations")
   jax.config.update("jax_disable_most_optimizations", True)
   yield
   jax.config.update("jax_disable_most_optimizations", before)
