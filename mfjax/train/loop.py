@@ -38,7 +38,7 @@ import jax
 from tqdm.auto import tqdm
 
 from mfjax.configs import Config, ConfigError, TrainConfig
-from mfjax.models import MaskFuser
+from mfjax.models import build_model
 from mfjax.train.checkpoint import Checkpointer, check_init_from, restore_params
 from mfjax.train.metrics import MetricsWriter
 from mfjax.train.optimizer import make_optimizer
@@ -183,7 +183,7 @@ def run_training(
       example, _ = batch_fn(0)
       if example.batch_size != train.batch_size:
         raise ValueError(f"batch_fn gives batches of {example.batch_size}, train.batch_size is {train.batch_size}")
-    model = MaskFuser(config)
+    model = build_model(config)
     optimizer = make_optimizer(config.optimizer, train.steps)
     state = create_train_state(model, optimizer, example, train.seed)
     if init_from is not None:
