@@ -1,7 +1,7 @@
 """Every row of the paper's Tables I-III: each variant trains one step; TransFuser matches the reference's shapes and size.
 
-Only `test_variant_trains_one_step` compiles a network (one init + forward +
-backward per distinct variant config, with XLA's optimisations off); the
+Only `test_variant_trains_one_step` compiles a network (one forward + backward
+per distinct variant config, with XLA's optimisations off); the
 shape and size checks run on `jax.eval_shape`, the layer checks on tiny
 modules against numpy.
 """
@@ -210,23 +210,53 @@ def fast_compiles():
   jax.config.update("jax_disable_most_optimizations", before)
 
 
+@pytest.fixture(scope="module")
+def tiny_frames():
+  return jax.jit(random_batch, static_argnums=(1, 2))(jax.random.key(0), get_config("tiny"), 2)
+
+
+def host_params(abstract):
+  """Parameters for an abstract param tree, drawn with numpy: LeCun-normal kernels, unit scales, zero biases.
+
+  Flax's own initialisers are traced (jax.eval_shape of `init`) but not
+  compiled: compiling them costs as much as the forward and backward pass.
+  """
+  rng = np.random.default_rng(0)
+
+  def draw(path, leaf):
+    name = jax.tree_util.keystr(path[-1:])
+    if "scale" in name:
+      return np.ones(leaf.shape, leaf.dtype)
+    if "bias" in name or leaf.ndim < 2:
+      return np.zeros(leaf.shape, leaf.dtype)
+    fan_in = int(np.prod(leaf.shape[:-1]))
+    return (rng.standard_normal(leaf.shape) / np.sqrt(fan_in)).astype(leaf.dtype)
+
+  return jax.tree_util.tree_map_with_path(draw, abstract)
+
+
 @pytest.mark.parametrize("variant", UNIQUE_VARIANTS)
-def test_variant_trains_one_step(variant, fast_compiles):
-  """Init, forward and backward through the training objective in one compile: finite, and the inputs reach the loss."""
-  config = get_config("tiny", variant)
+def test_variant_trains_one_step(variant, fast_compiles, tiny_frames):
+  """Forward and backward through the training objective in one compile: finite, and both inputs reach the loss.
+
+  The tiny preset with a 1-layer ViT (a test-sized config: every variant's
+  blocks, fewer repeats of them); parameters from `host_params`.
+  """
+  config = get_config("tiny", variant, overrides=["model.vit_layers=1"])
   model = build_model(config)
-  inputs, labels = random_batch(jax.random.key(0), config, 2)
+  inputs, labels = tiny_frames
   masked = config.model.late_fusion != "cnn"
   ratio = 0.5 if masked else 0.0
+  rngs = {"params": jax.random.key(1), "masking": jax.random.key(2)}
+  params = host_params(jax.eval_shape(lambda x: model.init(rngs, x, ratio, masked), inputs))
 
   @jax.jit
-  def step(inputs, labels):
-    params = model.init({"params": jax.random.key(1), "masking": jax.random.key(2)}, inputs, ratio, masked)
+  def step(params, inputs, labels):
     (loss, (terms, _, _)), grads = jax.value_and_grad(objective, has_aux=True)(
         params, model, inputs, labels, jax.random.key(3), ratio, masked)
     return loss, terms, grads
 
-  loss, terms, grads = jax.device_get(step(inputs, labels))
+  loss, terms, grads = jax.device_get(step(params, inputs, labels))
   assert np.isfinite(loss) and all(np.isfinite(v) for v in terms.values()), terms
   assert ("reconstruction_image" in terms) == masked
   assert all(np.all(np.isfinite(g)) for g in jax.tree.leaves(grads))

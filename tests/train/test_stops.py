@@ -89,12 +89,13 @@ def test_a_non_finite_step_stops_the_run_before_it_is_saved(tmp_path, train):
 
 @pytest.mark.parametrize("signum, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_a_signal_finishes_the_step_saves_and_exits_with_its_code(tmp_path, train, signum, code):
+  before = signal.getsignal(signum)  # SIG_IGN for SIGINT in a pytest-xdist worker
   source = _Source(on_step=lambda step: step == 3 and os.kill(os.getpid(), signum))
   with pytest.raises(TrainingInterrupted, match=f"stopped by {signal.Signals(signum).name} after step 3") as error:
     _loop(tmp_path, train, source)
   assert error.value.exit_code == code
   assert _steps(tmp_path) == [2, 3] and (tmp_path / "checkpoints" / "3" / "sha256.json").exists()
-  assert signal.getsignal(signum) in (signal.default_int_handler, signal.SIG_DFL)  # handlers restored
+  assert signal.getsignal(signum) == before  # handlers restored
 
 
 def test_a_second_ctrl_c_interrupts_at_once(tmp_path, train):
