@@ -1,6 +1,6 @@
 """Adapter: `mfjax.sim` world state -> `Scene` (ego frame) and the towns' `GroundMap`.
 
-Written against the sim API of issue 3 (`WorldState`, `Town`, `lights.light_state`).
+Written against the sim API (`WorldState`, `Town`, `lights.light_state`).
 What the sim provides and how it becomes primitives:
   * NPC vehicles (`world.vehicles`: box centre, yaw, length, width): boxes
     0 to VEHICLE_HEIGHT_M, a colour per slot;

@@ -1,4 +1,4 @@
-"""Env fuzz (issue 14.10): random actions with NaN / +-inf / out-of-range values over every world preset and town.
+"""Env fuzz: random actions with NaN / +-inf / out-of-range values over every world preset and town.
 
 For each preset (`tiny`, `cpu`, `paper`) one jitted lax.scan drives a vmapped
 batch of envs (env b in town b mod num_towns, so every town of the preset is
