@@ -63,9 +63,21 @@ def augment_inputs(inputs: SensorInput, rng: jax.Array, sample_ids: jax.Array, r
 
 
 def all_finite(tree) -> jax.Array:
-  """[] float32: 1.0 when every float leaf of `tree` is free of NaN and inf, else 0.0 (one flag for the step)."""
-  flags = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree) if jnp.issubdtype(jnp.result_type(x), jnp.inexact)]
-  return jnp.all(jnp.stack(flags)).astype(jnp.float32) if flags else jnp.ones((), jnp.float32)
+  """[] float32: 1.0 when every float leaf of `tree` is free of NaN and inf, else 0.0 (one flag for the step).
+
+  The leaves are raveled into one vector and checked by one reduction, so
+  the check compiles to one kernel however many leaves the tree has.
+  """
+  leaves = [jnp.ravel(x).astype(jnp.float32) for x in jax.tree.leaves(tree)
+            if jnp.issubdtype(jnp.result_type(x), jnp.inexact)]
+  if not leaves:
+    return jnp.ones((), jnp.float32)
+  return jnp.all(jnp.isfinite(jnp.concatenate(leaves))).astype(jnp.float32)
+
+
+def global_norm(tree) -> jax.Array:
+  """[] float32: the L2 norm of all leaves of `tree` together, as `optax.global_norm`, over one raveled vector."""
+  return jnp.sqrt(jnp.sum(jnp.square(jnp.concatenate([jnp.ravel(x).astype(jnp.float32) for x in jax.tree.leaves(tree)]))))
 
 
 def make_update_fn(
@@ -95,7 +107,7 @@ def make_update_fn(
       grads, terms = jax.lax.pmean((grads, terms), axis_name)
     updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    metrics = dict(terms, grad_norm=optax.global_norm(grads), finite=all_finite((terms, grads, params, opt_state)))
+    metrics = dict(terms, grad_norm=global_norm(grads), finite=all_finite((terms, grads, params, opt_state)))
     new_state = state.replace(params=params, opt_state=opt_state, step=state.step + 1)
     return new_state, metrics
 
