@@ -14,6 +14,12 @@ Pretraining"; reductions follow TransFuser 2022 and MAE):
 Every normaliser is clamped at 1 (or guarded), so zero centres or zero masked
 tokens give finite losses. Inputs are cast to float32.
 
+Which terms a stage optimises is `stage_terms(stage, loss_config)`: imitation
+every supervised term; pretraining per `loss.pretrain_objective` ('paper':
+reconstruction + perception auxiliaries, no waypoints; 'all'; 'reconstruction').
+`total_loss(..., include=...)` computes only those (a term left out is
+neither computed nor logged, so its labels are not read).
+
 Data parallelism: with `axis_name` set (inside shard_map / pmap), every
 count normaliser is the mean of the per-device counts over that axis, so that
 the mean over devices of the per-device losses (what `lax.pmean` of the
@@ -35,6 +41,33 @@ NORM_PIX_EPS = 1e-6  # MAE's variance epsilon for norm_pix_loss
 # Per-channel weights of the box regression L1: size and offset are means over
 # their 2 channels (TransFuser's avg_factor * 2), the yaw residual counts once.
 REGRESSION_CHANNEL_WEIGHTS = (0.5, 0.5, 0.5, 0.5, 1.0)
+
+
+WAYPOINT_TERMS = ("waypoints",)
+PERCEPTION_TERMS = ("depth", "semantics", "bev", "detection_heatmap", "detection_yaw", "detection_regression")
+SUPERVISED_TERMS = WAYPOINT_TERMS + PERCEPTION_TERMS
+RECONSTRUCTION_TERMS = ("reconstruction_image", "reconstruction_lidar")
+
+
+def stage_terms(stage: str, loss_config: LossConfig) -> tuple[str, ...]:
+  """The loss terms a training stage optimises (names of `total_loss`'s terms and LossConfig weights).
+
+  'imitation': every supervised term. 'pretrain', by `loss_config.pretrain_objective`:
+  'paper' = reconstruction + perception auxiliaries (the waypoints are stage 2's),
+  'all' = reconstruction + every supervised term, 'reconstruction' = reconstruction only.
+  """
+  if stage == "imitation":
+    return SUPERVISED_TERMS
+  if stage != "pretrain":
+    raise ValueError(f"stage must be 'pretrain' or 'imitation', got {stage!r}")
+  objective = loss_config.pretrain_objective
+  if objective == "paper":
+    return RECONSTRUCTION_TERMS + PERCEPTION_TERMS
+  if objective == "all":
+    return RECONSTRUCTION_TERMS + SUPERVISED_TERMS
+  if objective == "reconstruction":
+    return RECONSTRUCTION_TERMS
+  raise ValueError(f"loss.pretrain_objective must be 'paper', 'all' or 'reconstruction', got {objective!r}")
 
 
 def _f32(x: jax.Array) -> jax.Array:
@@ -178,8 +211,9 @@ def total_loss(
     masks: Optional[tuple[jax.Array, jax.Array]],
     loss_config: LossConfig,
     axis_name: Optional[str] = None,
+    include: Optional[tuple[str, ...]] = None,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
-  """Weighted sum of every term that the inputs allow.
+  """Weighted sum of every term that the inputs allow (and `include` names, when given).
 
   A supervised term is computed when `labels` is given and its prediction field
   is not None; a reconstruction term when `reconstruction_targets` =
@@ -187,7 +221,9 @@ def total_loss(
   `pred.reconstruction_*` is not None. `masks` = (mask_image [B, Ni],
   mask_lidar [B, Nl]) (1 = removed); with `masks=None` the reconstruction is
   averaged over all tokens (nothing was masked). `axis_name`: the data axis
-  when called per device (see the module docstring).
+  when called per device (see the module docstring). `include` (e.g.
+  `stage_terms(...)`) restricts the terms to those names; the others are not
+  computed and their labels are not read.
 
   Returns:
     (total, terms): total is sum_i weight_i * term_i with weights from the
@@ -195,29 +231,36 @@ def total_loss(
     unweighted, keyed by those names, plus 'total'.
   """
   terms: dict[str, jax.Array] = {}
+  if include is not None:
+    unknown = sorted(set(include) - set(SUPERVISED_TERMS + RECONSTRUCTION_TERMS))
+    if unknown:
+      raise ValueError(f"total_loss: unknown term(s) {unknown} in include")
+    wanted = lambda name: name in include  # noqa: E731
+  else:
+    wanted = lambda name: True  # noqa: E731
   if labels is not None:
-    if pred.waypoints is not None:
+    if pred.waypoints is not None and wanted("waypoints"):
       terms["waypoints"] = waypoint_l1(pred.waypoints, labels.waypoints)
-    if pred.depth is not None:
+    if pred.depth is not None and wanted("depth"):
       terms["depth"] = depth_l1(pred.depth, labels.depth)
-    if pred.semantics is not None:
+    if pred.semantics is not None and wanted("semantics"):
       terms["semantics"] = semantic_ce(pred.semantics, labels.semantics)
-    if pred.bev is not None:
+    if pred.bev is not None and wanted("bev"):
       terms["bev"] = bev_ce(pred.bev, labels.bev, loss_config.bev_class_weights, axis_name)
-    if pred.heatmap is not None:
+    if pred.heatmap is not None and wanted("detection_heatmap"):
       terms["detection_heatmap"] = centernet_focal(
           pred.heatmap, labels.heatmap, loss_config.focal_alpha, loss_config.focal_beta, axis_name
       )
-    if pred.yaw_class is not None:
+    if pred.yaw_class is not None and wanted("detection_yaw"):
       terms["detection_yaw"] = yaw_ce_at_centres(pred.yaw_class, labels.yaw_class, labels.center_mask, axis_name)
-    if pred.box_regression is not None:
+    if pred.box_regression is not None and wanted("detection_regression"):
       terms["detection_regression"] = regression_l1_at_centres(
           pred.box_regression, labels.box_regression, labels.center_mask, axis_name
       )
   if reconstruction_targets is not None:
     fields = (("reconstruction_image", pred.reconstruction_image), ("reconstruction_lidar", pred.reconstruction_lidar))
     for index, (name, reconstruction) in enumerate(fields):
-      if reconstruction is None:
+      if reconstruction is None or not wanted(name):
         continue
       mask = None if masks is None else masks[index]
       terms[name] = reconstruction_mse(

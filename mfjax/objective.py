@@ -4,8 +4,9 @@
                                                 mask_ratio=0.75, reconstruct=True)
 
 Pretraining passes `labels=None` for unlabeled frames (reconstruction only)
-or labels for the auxiliary tasks; imitation passes labels and
-`reconstruct=False` (mask_ratio > 0 there is the masked-input augmentation).
+or labels for the auxiliary tasks, and `include=stage_terms('pretrain', ...)`
+to pick the objective; imitation passes labels and `reconstruct=False`
+(mask_ratio > 0 there is the masked-input augmentation).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import jax
 
 from mfjax.losses import total_loss
 from mfjax.models.factory import Model
-from mfjax.models.maskfuser import reconstruction_targets, token_grids
+from mfjax.models.maskfuser import reconstruction_targets, token_grids, token_reconstruction_targets
 from mfjax.types import Labels, SensorInput
 
 
@@ -30,6 +31,7 @@ def objective(
     reconstruct: bool = False,
     mask_noise: Optional[jax.Array] = None,
     axis_name: Optional[str] = None,
+    include: Optional[tuple[str, ...]] = None,
 ) -> tuple[jax.Array, tuple[dict, Any, dict]]:
   """Returns (total loss, (unweighted terms, predictions, aux)); differentiable in `params`.
 
@@ -38,14 +40,19 @@ def objective(
   dropout; without an rng the networks run deterministically).
   `mask_noise` [B, N], when given, fixes the masks instead of `rng`.
   `axis_name` names the data axis when called per device (loss normalisers
-  are then averaged over it, see `mfjax.losses`).
+  are then averaged over it, see `mfjax.losses`). `include` names the loss
+  terms to compute (`mfjax.losses.stage_terms`); None computes all the
+  inputs allow.
   """
   rngs = {} if rng is None else {"masking": rng, "dropout": jax.random.fold_in(rng, 1)}
   predictions, aux = model.apply(params, inputs, mask_ratio, reconstruct, mask_noise, rngs=rngs)
   targets = masks = None
   if reconstruct:
-    targets = reconstruction_targets(inputs, model.config)
+    if model.config.model.reconstruction_target == "tokens":
+      targets = token_reconstruction_targets(aux, model.config)
+    else:
+      targets = reconstruction_targets(inputs, model.config)
     (ih, iw), _ = token_grids(model.config)
     masks = (aux["mask"][:, : ih * iw], aux["mask"][:, ih * iw :])
-  loss, terms = total_loss(predictions, labels, targets, masks, model.config.loss, axis_name)
+  loss, terms = total_loss(predictions, labels, targets, masks, model.config.loss, axis_name, include)
   return loss, (terms, predictions, aux)

@@ -54,5 +54,7 @@ class Predictions:
   heatmap: jax.Array  # [B, s, s] logits (sigmoid gives the centre probability)
   yaw_class: jax.Array  # [B, s, s, num_yaw_bins] logits
   box_regression: jax.Array  # [B, s, s, 5]
-  reconstruction_image: Optional[jax.Array] = None  # [B, N_image, (8p)^2 * 3] camera pixels per token
-  reconstruction_lidar: Optional[jax.Array] = None  # [B, N_bev, (8p)^2 * 2] BEV histogram per token
+  # [B, N_image, (8p)^2 * 3] camera pixels per token ([B, N_image, D] with model.reconstruction_target='tokens')
+  reconstruction_image: Optional[jax.Array] = None
+  # [B, N_bev, (8p)^2 * 2] BEV histogram per token ([B, N_bev, D] with model.reconstruction_target='tokens')
+  reconstruction_lidar: Optional[jax.Array] = None

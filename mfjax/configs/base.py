@@ -171,6 +171,11 @@ class ModelConfig:
   decoder_dim: int = 512  # MAE decoder width
   decoder_layers: int = 4
   decoder_heads: int = 4
+  # What the MAE decoder reconstructs (it sets the width of the reconstruction heads, so it is a
+  # network field): 'pixels' = the raw camera pixels and LiDAR BEV histogram under each token (the
+  # paper's choice); 'tokens' = the tokeniser's own patch embeddings, stop-gradient (the paper's
+  # "ablationrec" alternative; `mfjax.models.maskfuser.reconstruction_targets`).
+  reconstruction_target: Literal["pixels", "tokens"] = "pixels"
   # Heads.
   num_waypoints: int = 4
   waypoint_hidden: int = 256  # z in R^256, the GRU hidden state
@@ -219,11 +224,26 @@ class ModelConfig:
       _check(0.0 <= lo < hi <= 1.0, f"model.mbt_depth_fractions must be increasing in [0, 1], got {self.mbt_depth_fractions}")
     _check(self.dtype in ("float32", "bfloat16"), f"model.dtype must be float32 or bfloat16, got {self.dtype!r}")
     _check(self.grouped_conv in ("native", "dense"), f"model.grouped_conv must be native or dense, got {self.grouped_conv!r}")
+    _check(self.reconstruction_target in ("pixels", "tokens"),
+           f"model.reconstruction_target must be 'pixels' or 'tokens', got {self.reconstruction_target!r}")
+
+
+PRETRAIN_OBJECTIVES = ("paper", "all", "reconstruction")
 
 
 @dataclasses.dataclass(frozen=True)
 class LossConfig:
-  """Loss weights (paper "Implementation Details") and reconstruction options."""
+  """Loss weights (paper "Implementation Details"), reconstruction options and the pretraining objective.
+
+  `pretrain_objective` picks the terms of stage 1 (`mfjax.losses.stage_terms`):
+    'paper'          masked reconstruction of both sensors plus the perception
+                     auxiliaries (depth, semantics, BEV, detection) predicted
+                     from the partially visible tokens; no waypoint term, the
+                     waypoints are learned in stage 2 (paper Sec. III-C, App.);
+    'all'            every term the labels allow, waypoints included;
+    'reconstruction' the two reconstruction terms only (no labels read).
+  Imitation always uses every supervised term and no reconstruction.
+  """
 
   waypoints: float = 1.0
   depth: float = 1.0
@@ -240,8 +260,11 @@ class LossConfig:
   focal_alpha: float = 2.0
   focal_beta: float = 4.0
   depth_max: float = 50.0  # m; depth labels are clipped here and scaled to [0, 1]
+  pretrain_objective: Literal["paper", "all", "reconstruction"] = "paper"
 
   def validate(self) -> None:
+    _check(self.pretrain_objective in PRETRAIN_OBJECTIVES,
+           f"loss.pretrain_objective must be one of {PRETRAIN_OBJECTIVES}, got {self.pretrain_objective!r}")
     for field in dataclasses.fields(self):
       value = getattr(self, field.name)
       if isinstance(value, float):
@@ -280,6 +303,12 @@ class TrainConfig:
   steps: int = 100_000  # gradient steps of the run (the lr decay is placed relative to it)
   pretrain_mask_ratio: float = 0.75  # MAE pretraining
   augment_mask_ratio: float = 0.0  # imitation: ratio of camera/BEV input patches blanked (0 = off)
+  # Imitation, in-loop frames: TransFuser 2022's LiDAR rotation augmentation. With probability
+  # `lidar_rotation_prob` a frame's LiDAR, BEV labels, boxes, waypoints and target point are rotated
+  # together about the LiDAR mount by an angle drawn uniformly in +-lidar_rotation_deg; the camera is
+  # unchanged (`mfjax.sensors.augment`). 0 deg = off.
+  lidar_rotation_deg: float = 20.0
+  lidar_rotation_prob: float = 0.9  # TransFuser: 1 - inv_augment_prob
   log_every: int = 50  # steps between metric lines
   checkpoint_every: int = 1000  # steps between checkpoints
   keep_checkpoints: int = 3  # the last k are kept
@@ -291,8 +320,14 @@ class TrainConfig:
     for name in ("pretrain_mask_ratio", "augment_mask_ratio"):
       value = getattr(self, name)
       _check(0.0 <= value < 1.0, f"train.{name} must be in [0, 1), got {value}")
+    _check(math.isfinite(self.lidar_rotation_deg) and 0.0 <= self.lidar_rotation_deg <= 180.0,
+           f"train.lidar_rotation_deg must be in [0, 180], got {self.lidar_rotation_deg}")
+    _check(0.0 <= self.lidar_rotation_prob <= 1.0, f"train.lidar_rotation_prob must be in [0, 1], got {self.lidar_rotation_prob}")
     for name in ("log_every", "checkpoint_every", "keep_checkpoints"):
       _check(getattr(self, name) > 0, f"train.{name} must be > 0, got {getattr(self, name)}")
+
+
+PRETRAIN_BEHAVIOURS = ("expert", "noisy_expert", "dagger")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -315,6 +350,14 @@ class RolloutConfig:
   warmup_frames: int = 1024  # frames recorded before the first update
   dagger_beta: float = 0.0  # per episode: probability that the learner (model + PID) drives; the expert labels
   action_noise: float = 0.0  # std of Gaussian noise added to the behaviour's steer and throttle
+  # Who drives while pretraining frames are recorded (the frames need no expert: the paper adds
+  # unlabelled frames). 'expert'; 'noisy_expert' = the expert plus Gaussian noise of std
+  # `pretrain_action_noise` on steer and throttle; 'dagger' = per episode the network being pretrained
+  # drives (its waypoints through the PID) with probability `pretrain_dagger_beta`. In pretraining these
+  # replace `dagger_beta` and `action_noise`, which are imitation's.
+  pretrain_behaviour: Literal["expert", "noisy_expert", "dagger"] = "expert"
+  pretrain_action_noise: float = 0.2
+  pretrain_dagger_beta: float = 0.5
 
   def validate(self) -> None:
     for name in ("num_envs", "frames_per_iteration", "action_repeat", "updates_per_iteration", "replay_capacity"):
@@ -326,6 +369,25 @@ class RolloutConfig:
     _check(0.0 <= self.dagger_beta <= 1.0, f"rollout.dagger_beta must be in [0, 1], got {self.dagger_beta}")
     _check(math.isfinite(self.action_noise) and self.action_noise >= 0.0,
            f"rollout.action_noise must be finite and >= 0, got {self.action_noise}")
+    _check(self.pretrain_behaviour in PRETRAIN_BEHAVIOURS,
+           f"rollout.pretrain_behaviour must be one of {PRETRAIN_BEHAVIOURS}, got {self.pretrain_behaviour!r}")
+    _check(math.isfinite(self.pretrain_action_noise) and self.pretrain_action_noise >= 0.0,
+           f"rollout.pretrain_action_noise must be finite and >= 0, got {self.pretrain_action_noise}")
+    _check(0.0 <= self.pretrain_dagger_beta <= 1.0,
+           f"rollout.pretrain_dagger_beta must be in [0, 1], got {self.pretrain_dagger_beta}")
+
+  def behaviour(self, stage) -> tuple[float, float]:
+    """(dagger beta, action noise std) of the behaviour that drives while `stage`'s frames are recorded.
+
+    stage 'pretrain' reads `pretrain_behaviour`; 'imitation' or None (frames recorded outside a
+    training stage, e.g. `experiments.record_dataset`) read `dagger_beta` and `action_noise`.
+    """
+    if stage == "pretrain":
+      return {"expert": (0.0, 0.0), "noisy_expert": (0.0, self.pretrain_action_noise),
+              "dagger": (self.pretrain_dagger_beta, 0.0)}[self.pretrain_behaviour]
+    if stage in ("imitation", None):
+      return self.dagger_beta, self.action_noise
+    raise ValueError(f"stage must be 'pretrain', 'imitation' or None, got {stage!r}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -20,7 +20,9 @@ image-only variant: its LiDAR branch reads a fixed coordinate grid.
 the 'masking' rng (`apply(..., rngs={'masking': key})`) or explicit
 `mask_noise` [B, N] (per-sample noise, as the data-parallel train step passes). `reconstruct=True`
 runs the MAE decoder (pretraining): the perception heads then read the
-decoder's restored tokens, and the reconstruction fields are filled.
+decoder's restored tokens, and the reconstruction fields are filled (raw
+sensor patches, or the tokens themselves with `model.reconstruction_target`
+= 'tokens').
 """
 
 from __future__ import annotations
@@ -140,6 +142,25 @@ def reconstruction_targets(inputs: SensorInput, config: Config) -> tuple[jax.Arr
   return image, patchify(inputs.lidar_bev.astype(jnp.float32), px)
 
 
+def token_reconstruction_targets(aux: dict, config: Config) -> tuple[jax.Array, Optional[jax.Array]]:
+  """The tokens themselves as the MAE target (`model.reconstruction_target='tokens'`, paper "ablationrec").
+
+  "The tokens" are the tokeniser's patch embeddings (`PatchEmbed` of the fused
+  stride-8 maps, before PE + SE, which the decoder adds back itself), under
+  `stop_gradient`: the target moves as the trunk trains, but the loss does not
+  pull the targets towards the predictions.
+
+  Returns:
+    image tokens [B, N_image, D] and BEV tokens [B, N_bev, D] (None for the
+    image-only variant), in token order.
+  """
+  (ih, iw), _ = token_grids(config)
+  tokens = jax.lax.stop_gradient(aux["patch_tokens"]).astype(jnp.float32)  # [B, N, D]
+  if config.model.modalities == "camera":
+    return tokens[:, : ih * iw], None
+  return tokens[:, : ih * iw], tokens[:, ih * iw :]
+
+
 def coordinate_grid(config: Config, batch: int) -> jax.Array:
   """[B, S, S, 2] BEV cell coordinates scaled to [-1, 1]: the image-only variant's LiDAR input."""
   s = config.lidar.bev_size
@@ -257,6 +278,7 @@ class MaskFuser(nn.Module):
     n_image = ih * iw
     image_tokens = PatchEmbed(m.token_dim, m.patch_size, dtype=dtype, name="image_patch_embed")(image)  # [B, Ni, D]
     bev_tokens = PatchEmbed(m.token_dim, m.patch_size, dtype=dtype, name="bev_patch_embed")(lidar)  # [B, Nb, D]
+    aux["patch_tokens"] = jnp.concatenate([image_tokens, bev_tokens], axis=1)  # [B, N, D], before PE + SE
     image_tokens, bev_tokens = PositionSegmentEmbedding(grids, name="token_embedding")([image_tokens, bev_tokens])
     aux["tokens"] = jnp.concatenate([image_tokens, bev_tokens], axis=1)  # [B, N, D]
 
@@ -291,13 +313,14 @@ class MaskFuser(nn.Module):
       )  # [B, N, Dd]
       aux["decoder_tokens"] = decoded
       px = TRUNK_STRIDE * m.patch_size
+      tokens = m.reconstruction_target == "tokens"  # else raw pixels / BEV histogram cells
       reconstruction["reconstruction_image"] = ReconstructionHead(
-          m.decoder_dim, px * px * 3, dtype=dtype, name="reconstruct_image"
-      )(decoded[:, :n_image])  # [B, Ni, px*px*3]
+          m.decoder_dim, m.token_dim if tokens else px * px * 3, dtype=dtype, name="reconstruct_image"
+      )(decoded[:, :n_image])  # [B, Ni, px*px*3 | D]
       if m.modalities == "camera_lidar":
         reconstruction["reconstruction_lidar"] = ReconstructionHead(
-            m.decoder_dim, px * px * 2, dtype=dtype, name="reconstruct_lidar"
-        )(decoded[:, n_image:])  # [B, Nb, px*px*2]
+            m.decoder_dim, m.token_dim if tokens else px * px * 2, dtype=dtype, name="reconstruct_lidar"
+        )(decoded[:, n_image:])  # [B, Nb, px*px*2 | D]
       head_tokens = nn.Dense(m.token_dim, dtype=dtype, name="decoder_to_heads")(decoded)  # [B, N, D]
 
     image_grid = head_tokens[:, :n_image].reshape(b, ih, iw, m.token_dim)  # [B, ih, iw, D]

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 from brax.envs.base import State, Wrapper
 
 from mfjax.configs import Config
+from mfjax.sensors import augment
 from mfjax.sensors import conditions as conditions_lib
 from mfjax.sensors.bev_labels import bev_semantic_map, vehicle_targets
 from mfjax.sensors.camera import downsample_labels, render_camera, scene_primitives
@@ -83,19 +84,31 @@ class SensorFrame:
 
 
 def render_frame(scene: Scene, ground: GroundMap, conditions: conditions_lib.Conditions, rng: jax.Array,
-                 sensors: SensorConfig) -> SensorFrame:
-  """Camera + labels + LiDAR + BEV labels of one scene (jittable; vmap over scene, conditions, rng)."""
+                 sensors: SensorConfig, lidar_rotation: Optional[jax.Array] = None) -> SensorFrame:
+  """Camera + labels + LiDAR + BEV labels of one scene (jittable; vmap over scene, conditions, rng).
+
+  `lidar_rotation` ([] rad, may be traced): TransFuser's rotation
+  augmentation (`mfjax.sensors.augment`). The LiDAR points (and so the
+  histogram), the BEV map and the CenterNet targets are those of the scene
+  turned by that angle about the LiDAR mount; the camera and its labels are
+  not changed. None renders exactly as without augmentation.
+  """
   config = sensors.config
   rng_camera, rng_lidar = jax.random.split(rng)
   primitives = scene_primitives(scene)
   camera = render_camera(scene, ground, conditions, rng_camera, config.camera, sensors.camera_max_hits, primitives)
   depth, semantics = downsample_labels(camera.depth, camera.semantics, config.model.perception_stride)
   scan = scan_lidar(scene, ground, rng_lidar, config.lidar, sensors.lidar_scan, primitives)
+  label_scene = scene
+  if lidar_rotation is not None:
+    scan = scan.replace(points=augment.rotate_points(scan.points, lidar_rotation))
+    label_scene = augment.rotate_scene(scene, lidar_rotation, config.lidar.position[:2])
   size = config.model.bev_label_size
-  targets = vehicle_targets(scene, config.lidar, size, config.model.num_yaw_bins)
+  targets = vehicle_targets(label_scene, config.lidar, size, config.model.num_yaw_bins)
   return SensorFrame(
       image=camera.image, lidar_bev=lidar_bev(scan, config.lidar), points=scan.points, points_valid=scan.valid,
-      depth=depth, semantics=semantics, bev=bev_semantic_map(scene, ground, config.lidar, size, sensors.bev_max_samples),
+      depth=depth, semantics=semantics,
+      bev=bev_semantic_map(label_scene, ground, config.lidar, size, sensors.bev_max_samples),
       heatmap=targets.heatmap, yaw_class=targets.yaw_class, box_regression=targets.box_regression,
       center_mask=targets.center_mask)
 
@@ -113,13 +126,15 @@ def make_sensor_fn(sensors: SensorConfig, world_config):
   `conditions` ([] int32 in [0, 36), may be traced) overrides the weather x
   daylight preset of the frame (closed-loop suites give each route its own);
   None uses `sensors.conditions`, or the episode's draw when that is None.
+  `lidar_rotation` ([] rad, may be traced) renders the LiDAR side of the
+  frame rotated (`render_frame`) and turns the target point with it.
   """
   from mfjax.sim.env import target_point_ego  # the sim's ego-frame target point
 
   config = sensors.config
   patch_px = 8 * config.model.patch_size
 
-  def sensor_fn(world, towns, conditions=None) -> tuple[dict, dict]:
+  def sensor_fn(world, towns, conditions=None, lidar_rotation=None) -> tuple[dict, dict]:
     scene = scene_from_world(world, towns, world_config, sensors.budget)
     ground = ground_map(towns, world_config)
     key = episode_key(world)
@@ -131,13 +146,16 @@ def make_sensor_fn(sensors: SensorConfig, world_config):
     else:
       index = jnp.asarray(sensors.conditions, jnp.int32)
     frame = render_frame(scene, ground, conditions_lib.select_conditions(index),
-                         jax.random.fold_in(key_noise, world.step), sensors)
+                         jax.random.fold_in(key_noise, world.step), sensors, lidar_rotation)
+    target_point = target_point_ego(world)
+    if lidar_rotation is not None:
+      target_point = augment.rotate_about(target_point, lidar_rotation, config.lidar.position[:2])
     image, bev = frame.image, frame.lidar_bev
     if sensors.damage_ratio > 0.0:
       image, bev, _, _ = mask_patches(key_damage, image, bev, sensors.damage_ratio, patch_px, sensors.damage_mode,
                                       world.step)
     obs = {"pixels/camera": image, "lidar/bev": bev, "lidar/points": frame.points, "lidar/valid": frame.points_valid,
-           "speed": world.ego.speed[None], "target_point": target_point_ego(world), "command": world.progress.command}
+           "speed": world.ego.speed[None], "target_point": target_point, "command": world.progress.command}
     labels = {"depth": frame.depth, "semantics": frame.semantics, "bev": frame.bev, "heatmap": frame.heatmap,
               "yaw_class": frame.yaw_class, "box_regression": frame.box_regression,
               "center_mask": frame.center_mask, "conditions": index}

@@ -1,6 +1,6 @@
 """The driving world as in-loop training data: env, sensors, behaviour policy, sharded loop state.
 
-    world = DrivingWorld(config)                        # env + frame + behaviour policy of config.rollout
+    world = DrivingWorld(config, stage="imitation")     # env + frame + behaviour policy of config.rollout
     loop = world.init_loop(train_state, mesh, seed)     # envs, buffer, policies sharded over 'data'
     iteration = world.parallel_iteration(update, mesh)  # jitted shard_map of make_train_iteration
     loop, metrics = iteration(loop)
@@ -18,7 +18,15 @@
   > 0, each episode is driven with that probability by the learner (the
   current params' waypoints through TransFuser's PID, `mfjax.control`) while
   the expert still labels every frame (DAgger); `rollout.action_noise` adds
-  Gaussian noise to steer and throttle of whoever drives.
+  Gaussian noise to steer and throttle of whoever drives. With
+  `stage='pretrain'` the (beta, noise) pair comes from
+  `rollout.pretrain_behaviour` instead (`RolloutConfig.behaviour`): the
+  pretraining frames need not be the expert's.
+* Augmentation: with `stage='imitation'` and `train.lidar_rotation_deg` > 0,
+  each frame's LiDAR side, BEV labels, target point and waypoint labels are
+  turned about the LiDAR mount (TransFuser 2022, `mfjax.sensors.augment`); the
+  angle is a function of the env state (episode key, sim step), so resumed
+  runs record the same frames. `stage=None` (datasets, tests) never augments.
 * Storage: the replay ring holds frames at compact dtypes (uint8 images and
   histograms, uint16 depth and heatmaps, uint8 class ids;
   `mfjax.train.frame_store`) and the update reads them back as float32.
@@ -40,8 +48,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from mfjax.configs import Config
 from mfjax.control import ControllerConfig, init_controller, pid_control
 from mfjax.models import build_model
-from mfjax.sensors import SensorConfig, to_model_batch
-from mfjax.sensors.observe import LABEL_PREFIX, make_sensor_fn
+from mfjax.sensors import SensorConfig, augment, to_model_batch
+from mfjax.sensors.observe import LABEL_PREFIX, episode_key, make_sensor_fn
 from mfjax.sim import create_env, get_world_config
 from mfjax.train.frame_store import compact_frames, expand_frames
 from mfjax.train.parallel import DATA_AXIS
@@ -64,11 +72,22 @@ def _split_devices(num: int, devices: int, what: str) -> int:
   return num // devices
 
 
-class DrivingWorld:
-  """Env, frame function and behaviour policy of `config.rollout` (see the module docstring)."""
+ROTATION_SALT = 0x4C52  # folded into the episode key to draw the frame's LiDAR rotation
 
-  def __init__(self, config: Config, controller: ControllerConfig = ControllerConfig()):
+
+class DrivingWorld:
+  """Env, frame function and behaviour policy of `config.rollout` for `stage` (see the module docstring).
+
+  `stage` is the training stage the frames feed ('pretrain', 'imitation') or
+  None for frames outside training (the imitation behaviour, no augmentation).
+  """
+
+  def __init__(self, config: Config, controller: ControllerConfig = ControllerConfig(), stage=None):
     self.config = config.validate()
+    self.stage = stage
+    self.dagger_beta, self.action_noise = config.rollout.behaviour(stage)
+    self.rotate_lidar = stage == "imitation" and config.train.lidar_rotation_deg > 0.0 and \
+        config.train.lidar_rotation_prob > 0.0
     self.rollout_config = config.rollout
     self.world_config = get_world_config(config.rollout.world)
     self.env = create_env(self.world_config, batch_size=None, split="train")
@@ -78,10 +97,30 @@ class DrivingWorld:
     self.model = build_model(config)
 
   # -- the pieces of make_train_iteration ------------------------------------
+  def lidar_rotation(self, env_state) -> jax.Array:
+    """[N] rad: each env's frame rotation (0 where not augmented), a function of the env state alone."""
+    train = self.config.train
+    if not self.rotate_lidar:
+      return jnp.zeros(env_state.done.shape, jnp.float32)
+
+    def draw(world):
+      key = jax.random.fold_in(jax.random.fold_in(episode_key(world), ROTATION_SALT), world.step)
+      return augment.draw_rotation(key, train.lidar_rotation_deg, train.lidar_rotation_prob)
+
+    return jax.vmap(draw)(env_state.pipeline_state)
+
   def frame_fn(self, env_state) -> tuple[Any, Any]:
-    """(SensorInput, Labels) of the batched envs' current states."""
-    obs, labels = jax.vmap(lambda world: self.sensor_fn(world, self.towns))(env_state.pipeline_state)
-    info = {"expert_waypoints": env_state.info["expert_waypoints"], **{LABEL_PREFIX + k: v for k, v in labels.items()}}
+    """(SensorInput, Labels) of the batched envs' current states (rotated as `lidar_rotation` draws)."""
+    worlds = env_state.pipeline_state
+    waypoints = env_state.info["expert_waypoints"]  # [N, T, 2] vehicle frame
+    if self.rotate_lidar:
+      angles = self.lidar_rotation(env_state)
+      obs, labels = jax.vmap(lambda world, a: self.sensor_fn(world, self.towns, lidar_rotation=a))(worlds, angles)
+      centre = self.config.lidar.position[:2]
+      waypoints = jax.vmap(lambda w, a: augment.rotate_about(w, a, centre))(waypoints, angles)
+    else:
+      obs, labels = jax.vmap(lambda world: self.sensor_fn(world, self.towns))(worlds)
+    info = {"expert_waypoints": waypoints, **{LABEL_PREFIX + k: v for k, v in labels.items()}}
     inputs, labels = to_model_batch(obs, info, self.config)
     if self.config.lidar.encoder != "pillars":  # only the pillar encoder reads raw points: keep them out of the ring
       inputs = inputs.replace(lidar_points=None, lidar_valid=None)
@@ -89,7 +128,6 @@ class DrivingWorld:
 
   def policy_fn(self, params, env_state, frames, state: BehaviourState, rng: jax.Array):
     """Actions [N, 3] (steer, throttle, brake) of the behaviour policy, and its new state."""
-    rollout = self.rollout_config
     num = env_state.done.shape[0]
     key_beta, key_noise = jax.random.split(rng)
     # A new episode began where the previous step ended one: redraw the driver, reset its controller.
@@ -97,19 +135,22 @@ class DrivingWorld:
     fresh = jax.vmap(lambda _: init_controller(self.controller_config))(jnp.arange(num))
     controller = jax.tree.map(lambda f, c: jnp.where(new_episode.reshape((-1,) + (1,) * (c.ndim - 1)), f, c),
                               fresh, state.controller)
-    learner_drives = jnp.where(new_episode, jax.random.uniform(key_beta, (num,)) < rollout.dagger_beta,
+    learner_drives = jnp.where(new_episode, jax.random.uniform(key_beta, (num,)) < self.dagger_beta,
                                state.learner_drives)
     actions = env_state.info["expert_action"]
-    if rollout.dagger_beta > 0.0:
+    if self.dagger_beta > 0.0:
       inputs, _ = frames
-      predictions, _ = self.model.apply(params, inputs)
+      waypoints = self.model.apply(params, inputs)[0].waypoints  # [N, T, 2], in the (rotated) frame's view
+      if self.rotate_lidar:  # back to the vehicle frame the PID drives in
+        centre = self.config.lidar.position[:2]
+        waypoints = jax.vmap(lambda w, a: augment.rotate_about(w, -a, centre))(waypoints, self.lidar_rotation(env_state))
       speed = env_state.pipeline_state.ego.speed
       steer, throttle, brake, controller = jax.vmap(
-          lambda w, v, c: pid_control(w, v, c, self.controller_config))(predictions.waypoints, speed, controller)
+          lambda w, v, c: pid_control(w, v, c, self.controller_config))(waypoints, speed, controller)
       learner = jnp.stack([steer, throttle, brake], axis=-1)
       actions = jnp.where(learner_drives[:, None], learner, actions)
-    if rollout.action_noise > 0.0:
-      noise = rollout.action_noise * jax.random.normal(key_noise, (num, 2))
+    if self.action_noise > 0.0:
+      noise = self.action_noise * jax.random.normal(key_noise, (num, 2))
       actions = jnp.concatenate([jnp.clip(actions[:, :1] + noise[:, :1], -1.0, 1.0),
                                  jnp.clip(actions[:, 1:2] + noise[:, 1:], 0.0, 1.0), actions[:, 2:]], axis=-1)
     return actions, BehaviourState(learner_drives=learner_drives, controller=controller)
@@ -126,7 +167,7 @@ class DrivingWorld:
     example = jax.tree.map(lambda x: jnp.zeros(x.shape[1:], x.dtype), stored)
     buffer = replay_init(example, capacity)
     controller = jax.vmap(lambda _: init_controller(self.controller_config))(jnp.arange(num))
-    policy = BehaviourState(learner_drives=jax.random.uniform(key_beta, (num,)) < rollout.dagger_beta,
+    policy = BehaviourState(learner_drives=jax.random.uniform(key_beta, (num,)) < self.dagger_beta,
                             controller=controller)
     return env_state, buffer, policy
 

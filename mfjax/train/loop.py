@@ -87,11 +87,11 @@ class _BatchSource:
 class _RolloutSource:
   """M updates per call, on frames the call itself records in the driving world."""
 
-  def __init__(self, state, update, mesh, config: Config):
+  def __init__(self, state, update, mesh, config: Config, stage: Stage):
     from mfjax.train.driving import DrivingWorld
 
     rollout = config.rollout
-    self.world = DrivingWorld(config)
+    self.world = DrivingWorld(config, stage=stage)  # the stage's behaviour and augmentation
     self.loop = self.world.init_loop(replicate(state, mesh), mesh, config.train.seed)
     self.iteration = self.world.parallel_iteration(update, mesh, self.loop)
     self.warm = self.world.parallel_warmup(mesh, self.loop)
@@ -190,7 +190,7 @@ def run_training(
       state = state.replace(params=restore_params(init_from, state))
       state = state.replace(opt_state=optimizer.init(state.params))
     update = make_update_fn(model, optimizer, stage, axis_name="data")
-    source: Any = (_RolloutSource(state, update, mesh, config) if in_loop
+    source: Any = (_RolloutSource(state, update, mesh, config, stage) if in_loop
                    else _BatchSource(state, update, mesh, mode, batch_fn))
     if checkpointer.resume_step is not None:
       source.restore(checkpointer)

@@ -4,7 +4,8 @@
 
     rng        = fold_in(state.rng, state.step)
     mask noise = per-sample, from (rng, sample id)    # masks do not depend on sharding
-    grads      = d objective / d params                # this device's shard
+    dropout    = from fold_in(rng, 2) (and the device index under a data axis)
+    grads      = d objective / d params                # this device's shard, on the stage's terms
     grads, metrics = pmean(., axis_name)               # when axis_name is set
     params     = AdamW(params, grads)
     metrics['finite'] = 1.0 if the terms, grads, params and optimizer state are all finite, else 0.0
@@ -13,6 +14,13 @@ With `axis_name=None` it is a plain single-device step; with a name it runs
 under `jax.shard_map` (mesh axis) or `jax.pmap` (axis_name) unchanged, and the
 loss normalisers are averaged over the axis (mfjax.losses) so that 1 and D
 devices compute the same update for the same global batch.
+
+The terms are `mfjax.losses.stage_terms(stage, config.loss)`: in pretraining
+`loss.pretrain_objective` ('paper' by default: reconstruction + perception
+auxiliaries, no waypoint term). Dropout (TransFuser's GPT, `model.gpt_dropout`)
+is active in training: the objective gets a 'dropout' rng. Flax draws a
+dropout mask per device over its local batch, so unlike the MAE masks the
+dropout masks (not the expected update) depend on how the batch is split.
 """
 
 from __future__ import annotations
@@ -25,6 +33,7 @@ import jax.numpy as jnp
 import optax
 
 from mfjax.layers.masking import per_sample_noise
+from mfjax.losses import stage_terms
 from mfjax.models import MaskFuser, num_tokens
 from mfjax.models.maskfuser import TRUNK_STRIDE
 from mfjax.sensors.damage import mask_patches
@@ -77,6 +86,7 @@ def make_update_fn(
   in the global batch (0..B-1 on one device), used only to draw their masks.
   """
   mask_ratio, reconstruct = stage_masking(model, stage)
+  include = stage_terms(stage, model.config.loss)
   length = num_tokens(model.config)
   augment = model.config.train.augment_mask_ratio if stage == "imitation" else 0.0
   patch_px = TRUNK_STRIDE * model.config.model.patch_size
@@ -86,9 +96,12 @@ def make_update_fn(
     noise = per_sample_noise(rng, sample_ids, length) if mask_ratio > 0 else None
     if augment > 0:
       inputs = augment_inputs(inputs, jax.random.fold_in(rng, 1), sample_ids, augment, patch_px)
+    dropout_rng = jax.random.fold_in(rng, 2)
+    if axis_name is not None:
+      dropout_rng = jax.random.fold_in(dropout_rng, jax.lax.axis_index(axis_name))
 
     def loss_fn(params):
-      return objective(params, model, inputs, labels, None, mask_ratio, reconstruct, noise, axis_name)
+      return objective(params, model, inputs, labels, dropout_rng, mask_ratio, reconstruct, noise, axis_name, include)
 
     (_, (terms, _, _)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     if axis_name is not None:
