@@ -86,8 +86,10 @@ def test_rotated_scene_is_the_view_of_a_vehicle_yawed_about_the_lidar(scene, tin
 
 def test_camera_and_its_labels_are_unchanged(frames):
   plain, rotated = frames
-  for name in ("image", "depth", "semantics"):
-    np.testing.assert_array_equal(getattr(rotated, name), getattr(plain, name), err_msg=name)
+  # Two compiled programs render them, so float fields may differ by rounding only.
+  np.testing.assert_allclose(rotated.image, plain.image, atol=1e-6)
+  np.testing.assert_allclose(rotated.depth, plain.depth, rtol=1e-6)
+  np.testing.assert_array_equal(rotated.semantics, plain.semantics)
 
 
 def test_lidar_points_and_histogram_are_the_rotated_cloud(frames, tiny):

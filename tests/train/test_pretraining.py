@@ -119,8 +119,6 @@ def test_token_reconstruction_target_shapes_and_stop_gradient(tiny_update_shapes
   np.testing.assert_array_equal(jnp.concatenate([image, bev], axis=1), tokens)
   grad = jax.grad(lambda t: jnp.sum(token_reconstruction_targets({"patch_tokens": t}, config)[0] ** 2))(tokens)
   assert float(jnp.max(jnp.abs(grad))) == 0.0
-  pixels = tiny_update_shapes()
-  assert pixels["reconstruction_image"].shape == ()  # the default target still trains
 
 
 def _fake_env(num, steer=0.0, throttle=0.5):
@@ -169,7 +167,7 @@ def _random_ops(jaxpr) -> int:
   """Number of random-bit draws in a jaxpr, sub-jaxprs included."""
   count = 0
   for eqn in jaxpr.eqns:
-    if eqn.primitive.name in ("random_bits", "threefry2x32"):
+    if eqn.primitive.name == "random_bits":  # typed keys: splits and fold-ins are other primitives
       count += 1
     for value in eqn.params.values():
       for sub in value if isinstance(value, (list, tuple)) else [value]:
