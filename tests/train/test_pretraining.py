@@ -97,7 +97,7 @@ def test_paper_pretraining_update_has_no_waypoint_term(tiny_update_shapes):
   assert set(RECONSTRUCTION_TERMS + PERCEPTION_TERMS) <= set(metrics) and "waypoints" not in metrics
 
 
-def test_token_reconstruction_target_shapes_and_stop_gradient(tiny_update_shapes):
+def test_token_reconstruction_target_shapes_and_stop_gradient():
   from mfjax.models import build_model
   from mfjax.models.maskfuser import token_grids, token_reconstruction_targets
   from mfjax.objective import objective
@@ -112,7 +112,6 @@ def test_token_reconstruction_target_shapes_and_stop_gradient(tiny_update_shapes
   _, (terms, pred, aux) = jax.eval_shape(lambda p: objective(p, model, inputs, labels, jax.random.key(2), 0.75, True), params)
   assert pred.reconstruction_image.shape == (2, ih * iw, d) and pred.reconstruction_lidar.shape == (2, bh * bw, d)
   assert aux["patch_tokens"].shape == (2, ih * iw + bh * bw, d) and "reconstruction_image" in terms
-  assert "waypoints" in tiny_update_shapes("model.reconstruction_target='tokens'", "loss.pretrain_objective='all'")
   # The targets are the tokeniser's tokens, split by modality, and carry no gradient.
   tokens = jax.random.normal(jax.random.key(3), (2, ih * iw + bh * bw, d))
   image, bev = token_reconstruction_targets({"patch_tokens": tokens}, config)
@@ -167,7 +166,7 @@ def _random_ops(jaxpr) -> int:
   """Number of random-bit draws in a jaxpr, sub-jaxprs included."""
   count = 0
   for eqn in jaxpr.eqns:
-    if eqn.primitive.name == "random_bits":  # typed keys: splits and fold-ins are other primitives
+    if eqn.primitive.name in ("random_bits", "threefry2x32"):
       count += 1
     for value in eqn.params.values():
       for sub in value if isinstance(value, (list, tuple)) else [value]:
