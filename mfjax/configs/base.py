@@ -279,7 +279,8 @@ class TrainConfig:
   batch_size: int = 128  # global batch, split over the data axis
   steps: int = 100_000  # gradient steps of the run (the lr decay is placed relative to it)
   pretrain_mask_ratio: float = 0.75  # MAE pretraining
-  augment_mask_ratio: float = 0.0  # imitation: ratio of camera/BEV input patches blanked (0 = off)
+  augment_mask_ratio: float = 0.0  # imitation: the masked-augmentation ratio (0 = off)
+  augment_damage: str = "patch"  # what the ratio hides: a mode of mfjax.sensors.damage.DAMAGE_MODES
   log_every: int = 50  # steps between metric lines
   checkpoint_every: int = 1000  # steps between checkpoints
   keep_checkpoints: int = 3  # the last k are kept
@@ -293,6 +294,10 @@ class TrainConfig:
       _check(0.0 <= value < 1.0, f"train.{name} must be in [0, 1), got {value}")
     for name in ("log_every", "checkpoint_every", "keep_checkpoints"):
       _check(getattr(self, name) > 0, f"train.{name} must be > 0, got {getattr(self, name)}")
+    from mfjax.sensors.damage import DAMAGE_MODES  # the one damage vocabulary (evaluation and training)
+
+    _check(self.augment_damage in DAMAGE_MODES,
+           f"train.augment_damage must be one of {', '.join(DAMAGE_MODES)}, got {self.augment_damage!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -351,6 +356,9 @@ class Config:
     self.train.validate()
     self.rollout.validate()
     m, cam, lid = self.model, self.camera, self.lidar
+    _check(self.train.augment_damage != "token" or (m.architecture == "maskfuser" and m.late_fusion != "cnn"),
+           f"train.augment_damage='token' masks joint tokens, which model.architecture={m.architecture!r} with "
+           f"model.late_fusion={m.late_fusion!r} does not have; use a sensor damage mode such as 'patch'")
     token_px = 8 * m.patch_size  # trunk stride 8, then patch_size cells
     _check(
         cam.height % token_px == 0 and cam.width % token_px == 0,

@@ -7,14 +7,14 @@ from mfjax.sensors.bev_labels import bev_semantic_map, vehicle_boxes, vehicle_ta
 from mfjax.sensors.camera import CameraFrame, camera_rays, downsample_labels, render_camera, scene_primitives
 from mfjax.sensors.conditions import (DAYLIGHT_NAMES, NUM_CONDITIONS, WEATHER_NAMES, Conditions, conditions_table,
                                       make_conditions, sample_conditions, select_conditions)
-from mfjax.sensors.damage import mask_patches, masked_patch_count
+from mfjax.sensors.damage import DAMAGE_MODES, damage_frame, damage_inputs, mask_patches, masked_patch_count, token_keep
 from mfjax.sensors.lidar import LidarScan, LidarScanConfig, default_scan, lidar_bev, scan_lidar
 from mfjax.sensors.observe import (LabelsToInfo, SensorConfig, SensorFrame, make_observation_fn, make_sensor_fn,
                                    render_frame, to_model_batch)
 from mfjax.sensors.scene import Boxes, Cylinders, GroundMap, LightHeads, Scene, flat_ground
 
 __all__ = [
-    "Boxes", "CameraFrame", "Conditions", "Cylinders", "DAYLIGHT_NAMES", "GroundMap", "LabelsToInfo", "LidarScan",
+    "Boxes", "CameraFrame", "DAMAGE_MODES", "damage_frame", "damage_inputs", "token_keep", "Conditions", "Cylinders", "DAYLIGHT_NAMES", "GroundMap", "LabelsToInfo", "LidarScan",
     "LidarScanConfig", "LightHeads", "NUM_CONDITIONS", "Scene", "SensorConfig", "SensorFrame", "WEATHER_NAMES",
     "bev_semantic_map", "camera_rays", "conditions_table", "default_scan", "downsample_labels", "flat_ground",
     "lidar_bev", "make_conditions", "make_observation_fn", "make_sensor_fn", "mask_patches", "masked_patch_count",

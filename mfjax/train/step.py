@@ -27,7 +27,7 @@ import optax
 from mfjax.layers.masking import per_sample_noise
 from mfjax.models import MaskFuser, num_tokens
 from mfjax.models.maskfuser import TRUNK_STRIDE
-from mfjax.sensors.damage import mask_patches
+from mfjax.sensors.damage import TOKEN_MODES, check_token_ratios, damage_inputs
 from mfjax.objective import objective
 from mfjax.train.state import TrainState
 from mfjax.types import Labels, SensorInput
@@ -47,19 +47,18 @@ def stage_masking(model: MaskFuser, stage: Stage) -> tuple[float, bool]:
   raise ValueError(f"stage must be 'pretrain' or 'imitation', got {stage!r}")
 
 
-def augment_inputs(inputs: SensorInput, rng: jax.Array, sample_ids: jax.Array, ratio: float, patch_px: int) -> SensorInput:
-  """Masked-input augmentation: blanks `ratio` of each frame's camera and BEV patches.
+def augment_inputs(inputs: SensorInput, rng: jax.Array, sample_ids: jax.Array, ratio: float, patch_px: int,
+                   damage: str = "patch", lidar=None) -> SensorInput:
+  """Masked-input augmentation: the sensor damage `damage` (default: `ratio` of camera and BEV patches blanked).
 
   The same damage as the sensor-damage evaluation (`mfjax.sensors.damage`), on
-  raw inputs, so that it also serves the CNN (TransFuser) baseline, as the
-  paper's fine-tuned baselines. Each sample's patches depend only on (rng, its
-  global sample id).
+  raw inputs (raw LiDAR points too, for the pillar encoder), so that it also
+  serves the CNN (TransFuser) baseline, as the paper's fine-tuned baselines.
+  Each sample's damage depends only on (rng, its global sample id). 'token'
+  damage is not an input damage: the update masks the tokens instead.
   """
   keys = jax.vmap(lambda i: jax.random.fold_in(rng, i))(sample_ids)
-  image, lidar_bev, _, _ = jax.vmap(lambda k, im, bev: mask_patches(k, im, bev, ratio, patch_px))(
-      keys, inputs.image, inputs.lidar_bev
-  )
-  return inputs.replace(image=image, lidar_bev=lidar_bev)
+  return damage_inputs(keys, inputs, ratio, patch_px, lidar, damage, mode="episode")[0]
 
 
 def all_finite(tree) -> jax.Array:
@@ -79,13 +78,18 @@ def make_update_fn(
   mask_ratio, reconstruct = stage_masking(model, stage)
   length = num_tokens(model.config)
   augment = model.config.train.augment_mask_ratio if stage == "imitation" else 0.0
+  damage = model.config.train.augment_damage
+  if augment > 0 and damage in TOKEN_MODES:  # masked augmentation of the joint tokens: MAE masking in imitation
+    check_token_ratios(model.config, [augment])  # refuses TransFuser / CNN rows, and ratios that hide every token
+    mask_ratio, augment = augment, 0.0
   patch_px = TRUNK_STRIDE * model.config.model.patch_size
 
   def update(state: TrainState, inputs: SensorInput, labels: Optional[Labels], sample_ids: jax.Array):
     rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
     noise = per_sample_noise(rng, sample_ids, length) if mask_ratio > 0 else None
     if augment > 0:
-      inputs = augment_inputs(inputs, jax.random.fold_in(rng, 1), sample_ids, augment, patch_px)
+      inputs = augment_inputs(inputs, jax.random.fold_in(rng, 1), sample_ids, augment, patch_px, damage,
+                              model.config.lidar)
 
     def loss_fn(params):
       return objective(params, model, inputs, labels, None, mask_ratio, reconstruct, noise, axis_name)

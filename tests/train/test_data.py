@@ -64,9 +64,9 @@ def test_masked_input_augmentation_blanks_whole_patches_per_sample():
   config = get_config("tiny")
   inputs, _ = random_batch(jax.random.key(0), config, 2)
   inputs = inputs.replace(image=inputs.image + 1.0)  # no pixel is 0 before masking
-  out = augment_inputs(inputs, jax.random.key(1), jnp.arange(2), 0.5, 32)
+  out = augment_inputs(inputs, jax.random.key(1), jnp.arange(2), 0.5, 32, lidar=config.lidar)
   zero_patches = (np.asarray(out.image).reshape(2, 1, 32, 4, 32, 3) == 0).all(axis=(2, 4, 5))
   assert zero_patches.sum(axis=(1, 2)).tolist() == [2, 2]  # 4 - int(4 * 0.5) of 4 camera patches each
-  alone = inputs.replace(image=inputs.image[1:], lidar_bev=inputs.lidar_bev[1:])
-  again = augment_inputs(alone, jax.random.key(1), jnp.array([1]), 0.5, 32)  # sample 1 alone: same damage
+  alone = jax.tree.map(lambda x: x[1:], inputs)
+  again = augment_inputs(alone, jax.random.key(1), jnp.array([1]), 0.5, 32, lidar=config.lidar)  # sample 1 alone: same damage
   np.testing.assert_array_equal(again.image[0], out.image[1])
