@@ -2,6 +2,13 @@
 
 Shape letters: B batch, L query tokens, M key/value tokens, N heads, H head
 width, D model width.
+
+Attention maps: when the 'attention' collection is mutable
+(`apply(..., mutable=['attention'])`), every `MultiHeadAttention` computes its
+softmax weights explicitly, sows their mean over heads as
+`attention/.../weights` [B, L, M] (each row sums to 1) and uses those same
+weights for its output; otherwise it calls `jax.nn.dot_product_attention`.
+Both paths compute the same output (to float rounding).
 """
 
 from __future__ import annotations
@@ -37,7 +44,15 @@ class MultiHeadAttention(nn.Module):
     k_BxMxNxH = dense("key")(context_BxMxD)
     v_BxMxNxH = dense("value")(context_BxMxD)
     mask = None if mask_BxLxM is None else mask_BxLxM[:, None, :, :]  # [B, 1, L, M]
-    out_BxLxNxH = jax.nn.dot_product_attention(q_BxLxNxH, k_BxMxNxH, v_BxMxNxH, mask=mask)
+    if self.is_mutable_collection("attention"):
+      logits_BxNxLxM = jnp.einsum("blnh,bmnh->bnlm", q_BxLxNxH, k_BxMxNxH) / jnp.sqrt(head_dim).astype(q_BxLxNxH.dtype)
+      if mask is not None:
+        logits_BxNxLxM = jnp.where(mask, logits_BxNxLxM, jnp.finfo(logits_BxNxLxM.dtype).min)
+      weights_BxNxLxM = jax.nn.softmax(logits_BxNxLxM.astype(jnp.float32), axis=-1).astype(v_BxMxNxH.dtype)
+      self.sow("attention", "weights", weights_BxNxLxM.mean(axis=1))  # [B, L, M], mean over heads
+      out_BxLxNxH = jnp.einsum("bnlm,bmnh->blnh", weights_BxNxLxM, v_BxMxNxH)
+    else:
+      out_BxLxNxH = jax.nn.dot_product_attention(q_BxLxNxH, k_BxMxNxH, v_BxMxNxH, mask=mask)
     return nn.DenseGeneral(dim, axis=(-2, -1), dtype=self.dtype, name="out")(out_BxLxNxH)  # [B, L, D]
 
 
@@ -78,7 +93,8 @@ class TransformerEncoder(nn.Module):
   """`num_layers` pre-LN blocks followed by a final LayerNorm.
 
   With `context`, every block cross-attends to it (a decoder without causal
-  masking, as the MBT polar queries use).
+  masking, as the MBT polar queries use). `mask_BxLxM` (bool, True = may
+  attend) reaches every block's attention.
   """
 
   num_layers: int
@@ -88,9 +104,10 @@ class TransformerEncoder(nn.Module):
   dtype: Dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, x_BxLxD: jax.Array, context_BxMxD: Optional[jax.Array] = None) -> jax.Array:
+  def __call__(self, x_BxLxD: jax.Array, context_BxMxD: Optional[jax.Array] = None,
+               mask_BxLxM: Optional[jax.Array] = None) -> jax.Array:
     for i in range(self.num_layers):
-      x_BxLxD = TransformerBlock(self.num_heads, self.mlp_ratio, self.dtype, name=f"block_{i}")(x_BxLxD, context_BxMxD)
+      x_BxLxD = TransformerBlock(self.num_heads, self.mlp_ratio, self.dtype, name=f"block_{i}")(x_BxLxD, context_BxMxD, mask_BxLxM)
     if self.final_norm:
       x_BxLxD = nn.LayerNorm(dtype=self.dtype, name="norm")(x_BxLxD)
     return x_BxLxD

@@ -166,9 +166,18 @@ class MaskedSwin(nn.Module):
       mask_ratio: float = 0.0,
       rng: Optional[jax.Array] = None,
       noise_BxL: Optional[jax.Array] = None,
+      keep_BxL: Optional[jax.Array] = None,
   ) -> tuple[jax.Array, dict]:
+    """`keep_BxL` (bool, True = visible; with mask_ratio 0): test-time masking with a per-sample count, SimMIM-style
+    as in training (removed tokens become the mask token); aux 'visible' is then the whole [B, L, D] output."""
     mask_token = self.param("mask_token", nn.initializers.normal(0.02), (tokens_BxLxD.shape[-1],))
-    if mask_ratio > 0.0:
+    if keep_BxL is not None:
+      if mask_ratio > 0.0:
+        raise ValueError("MaskedSwin: give mask_ratio or keep_BxL, not both")
+      mask = (~keep_BxL.astype(bool)).astype(jnp.float32)  # [B, L]
+      ids_restore = jnp.argsort(jnp.argsort(mask, axis=1, stable=True), axis=1).astype(jnp.int32)
+      x = jnp.where(mask[:, :, None] > 0, mask_token.astype(tokens_BxLxD.dtype), tokens_BxLxD)  # [B, L, D]
+    elif mask_ratio > 0.0:
       if noise_BxL is None:
         rng = self.make_rng("masking") if rng is None else rng
       _, mask, ids_restore = random_masking(rng, tokens_BxLxD, mask_ratio, noise_BxL)
@@ -180,6 +189,8 @@ class MaskedSwin(nn.Module):
       shift = self.window // 2 if i % 2 else 0
       x = SwinBlock(self.grid_hw, self.window, shift, self.num_heads, self.mlp_ratio, self.dtype, name=f"block_{i}")(x)
     x = nn.LayerNorm(dtype=self.dtype, name="norm")(x)  # [B, L, D]
+    if keep_BxL is not None:
+      return x, {"visible": x, "mask": mask, "ids_restore": ids_restore}
     ids_shuffle = jnp.argsort(ids_restore, axis=1)  # [B, L]
     keep = x.shape[1] if mask_ratio == 0.0 else num_kept(x.shape[1], mask_ratio)
     visible = jnp.take_along_axis(x, ids_shuffle[:, :keep, None], axis=1)  # [B, K, D]

@@ -42,6 +42,7 @@ class MaskedViT(nn.Module):
       mask_ratio: float = 0.0,
       rng: Optional[jax.Array] = None,
       noise_BxL: Optional[jax.Array] = None,
+      keep_BxL: Optional[jax.Array] = None,
   ) -> tuple[jax.Array, dict]:
     """Returns (restored [B, L, D], aux).
 
@@ -49,7 +50,26 @@ class MaskedViT(nn.Module):
     [B, L] (1 = removed), 'ids_restore' [B, L].
     `rng` defaults to the module's 'masking' rng stream; `noise_BxL`, when
     given, is ranked instead of drawing noise (see `random_masking`).
+
+    `keep_BxL` (bool, True = visible; with mask_ratio 0) is test-time token
+    masking with a per-sample count: every token is encoded, but attention
+    reads only visible keys, so a visible token's output equals MAE's
+    encoding of the visible set alone (all other layers act per token); the
+    removed places get the mask token. aux 'visible' is then the restored
+    [B, L, D] sequence and 'ids_restore' puts the visible tokens first.
     """
+    if keep_BxL is not None:
+      if mask_ratio > 0.0:
+        raise ValueError("MaskedViT: give mask_ratio or keep_BxL, not both")
+      keep = keep_BxL.astype(bool)  # [B, L]
+      attend_BxLxL = jnp.broadcast_to(keep[:, None, :], keep.shape + keep.shape[-1:])  # keys that may be read
+      encoded_BxLxD = TransformerEncoder(self.num_layers, self.num_heads, self.mlp_ratio, dtype=self.dtype, name="encoder")(
+          tokens_BxLxD, mask_BxLxM=attend_BxLxL)
+      mask_token = self.param("mask_token", nn.initializers.normal(0.02), (tokens_BxLxD.shape[-1],))
+      restored_BxLxD = jnp.where(keep[:, :, None], encoded_BxLxD, mask_token.astype(encoded_BxLxD.dtype))
+      mask = (~keep).astype(jnp.float32)  # [B, L]
+      ids_restore = jnp.argsort(jnp.argsort(mask, axis=1, stable=True), axis=1).astype(jnp.int32)  # [B, L]
+      return restored_BxLxD, {"visible": restored_BxLxD, "mask": mask, "ids_restore": ids_restore}
     if mask_ratio > 0.0:
       if noise_BxL is None:
         rng = self.make_rng("masking") if rng is None else rng

@@ -18,7 +18,11 @@ image-only variant: its LiDAR branch reads a fixed coordinate grid.
 `MaskFuser(config)(inputs, mask_ratio=0.0, reconstruct=False)` returns
 `(Predictions, aux)`. mask_ratio = 0 is the driving mode; mask_ratio > 0 needs
 the 'masking' rng (`apply(..., rngs={'masking': key})`) or explicit
-`mask_noise` [B, N] (per-sample noise, as the data-parallel train step passes). `reconstruct=True`
+`mask_noise` [B, N] (per-sample noise, as the data-parallel train step passes). `token_keep` [B, N]
+bool (True = visible) instead masks a per-sample set of tokens with the ratio
+left traced, for test-time token damage (`mfjax.sensors.damage.token_keep`):
+the encoder then attends only to visible tokens, which gives MAE's output
+for that set. `reconstruct=True`
 runs the MAE decoder (pretraining): the perception heads then read the
 decoder's restored tokens, and the reconstruction fields are filled.
 """
@@ -203,6 +207,7 @@ class MaskFuser(nn.Module):
       mask_ratio: float = 0.0,
       reconstruct: bool = False,
       mask_noise: Optional[jax.Array] = None,
+      token_keep: Optional[jax.Array] = None,
   ) -> tuple[Predictions, dict]:
     cfg, m = self.config, self.config.model
     dtype = jnp.dtype(m.dtype)
@@ -218,8 +223,11 @@ class MaskFuser(nn.Module):
         if int(length * (1.0 - mask_ratio)) == 0:
           raise ValueError(f"mask_ratio={mask_ratio} keeps int({length} * (1 - {mask_ratio})) = 0 of {length} "
                            "tokens: nothing would be visible to the encoder; use a smaller ratio")
-    if m.late_fusion == "cnn" and (mask_ratio > 0.0 or reconstruct):
+    if m.late_fusion == "cnn" and (mask_ratio > 0.0 or reconstruct or token_keep is not None):
       raise ValueError("token masking and reconstruction need a ViT late fusion; model.late_fusion is 'cnn'")
+    if token_keep is not None and (mask_ratio > 0.0 or token_keep.shape != (inputs.batch_size, num_tokens(cfg))):
+      raise ValueError(f"token_keep must be [B, N] = {(inputs.batch_size, num_tokens(cfg))} with mask_ratio 0, "
+                       f"got {token_keep.shape} with mask_ratio {mask_ratio}")
     b = inputs.batch_size
     aux: dict = {}
 
@@ -262,16 +270,17 @@ class MaskFuser(nn.Module):
 
     vit = lambda name: MaskedViT(m.vit_layers, m.vit_heads, m.mlp_ratio, dtype=dtype, name=name)
     if m.late_fusion == "vit_shared":
-      encoded, vit_aux = vit("encoder")(aux["tokens"], mask_ratio, noise_BxL=mask_noise)  # [B, N, D]
+      encoded, vit_aux = vit("encoder")(aux["tokens"], mask_ratio, noise_BxL=mask_noise, keep_BxL=token_keep)  # [B, N, D]
       mask, ids_restore, visible = vit_aux["mask"], vit_aux["ids_restore"], vit_aux["visible"]
     else:  # vit_separate | swin_separate: one encoder per modality, each masked at the same ratio.
       noise = (None, None) if mask_noise is None else (mask_noise[:, :n_image], mask_noise[:, n_image:])
+      keep = (None, None) if token_keep is None else (token_keep[:, :n_image], token_keep[:, n_image:])
       if m.late_fusion == "swin_separate":
         encoder = lambda name, grid: MaskedSwin(grid, m.vit_layers, m.vit_heads, m.swin_window, m.mlp_ratio, dtype=dtype, name=name)
       else:
         encoder = lambda name, grid: vit(name)
-      encoded_image, image_aux = encoder("image_encoder", grids[0])(image_tokens, mask_ratio, noise_BxL=noise[0])
-      encoded_bev, bev_aux = encoder("bev_encoder", grids[1])(bev_tokens, mask_ratio, noise_BxL=noise[1])
+      encoded_image, image_aux = encoder("image_encoder", grids[0])(image_tokens, mask_ratio, noise_BxL=noise[0], keep_BxL=keep[0])
+      encoded_bev, bev_aux = encoder("bev_encoder", grids[1])(bev_tokens, mask_ratio, noise_BxL=noise[1], keep_BxL=keep[1])
       encoded = jnp.concatenate([encoded_image, encoded_bev], axis=1)  # [B, N, D]
       mask = jnp.concatenate([image_aux["mask"], bev_aux["mask"]], axis=1)  # [B, N]
       ids_restore = jnp.concatenate([image_aux["ids_restore"], bev_aux["ids_restore"] + n_image], axis=1)
