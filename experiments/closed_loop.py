@@ -4,6 +4,15 @@
     python -m experiments.closed_loop --checkpoint runs/cpu_imitation   # expert + your trained model
     python -m experiments.closed_loop --checkpoint RUN --agent model --suite longset6 \
         --mask_ratios 0,0.25,0.5,0.75 --repeats 3 --gif_routes 0,1
+    python -m experiments.closed_loop --checkpoint RUN --agent model --damage camera_drop,lidar_drop,token
+
+--damage picks what a mask ratio r hides from the model (mfjax.sensors.damage):
+  patch         r of the camera and of the LiDAR BEV patches blanked (and the LiDAR points in them); the default
+  patch_camera  r of the camera patches only          patch_lidar  r of the LiDAR patches only
+  camera_drop   camera black, LiDAR patches at r      lidar_drop   LiDAR empty, camera patches at r
+  token         r of the joint tokens removed before the shared encoder (MAE masking; token models only)
+Each mode is one evaluation of the model at every --mask_ratios ratio; its rows are named model-...-<mode>
+(no suffix for patch).
 
 Writes results.json, results.md (DS / RC / IS and infractions per km per mask
 ratio, mean +- std over repeats) and GIFs into --out_dir (default
@@ -40,6 +49,16 @@ def _positive(text: str) -> int:
   return value
 
 
+def _damage_modes(text: str) -> list[str]:
+  from mfjax.sensors.damage import DAMAGE_MODES
+
+  modes = [x.strip() for x in text.split(",") if x.strip()]
+  bad = [m for m in modes if m not in DAMAGE_MODES]
+  if not modes or bad:
+    raise argparse.ArgumentTypeError(f"choose from {', '.join(DAMAGE_MODES)} (comma-separated), got {text!r}")
+  return list(dict.fromkeys(modes))
+
+
 def _ints(text: str) -> list[int]:
   return [int(x) for x in text.split(",") if x.strip()]
 
@@ -57,6 +76,8 @@ def main(argv=None) -> dict:
   parser.add_argument("--suite", choices=sorted(SUITES), default="smoke")
   parser.add_argument("--world", choices=("cpu", "paper", "tiny"), default="cpu")
   parser.add_argument("--mask_ratios", type=_mask_ratios, default=[0.0], help="model sensor-damage ratios, e.g. 0,0.25,0.5,0.75")
+  parser.add_argument("--damage", type=_damage_modes, default=["patch"],
+                      help="model damage modes, comma-separated (see above; default patch)")
   parser.add_argument("--repeats", type=_positive, default=1)
   parser.add_argument("--out_dir", default=None)
   parser.add_argument("--gif_routes", type=_ints, default=[0], help="suite route indices to render as GIFs (default 0; \"\" for none)")
@@ -78,7 +99,14 @@ def main(argv=None) -> dict:
     if not checkpoint:
       parser.error("--agent model needs --checkpoint RUN_DIR")
     config, params, label = load_model(checkpoint, args.step)
-    agents.append(model_agent(config, params, name="model-" + label.replace("@", "-")))
+    for damage in args.damage:
+      name = "model-" + label.replace("@", "-") + ("" if damage == "patch" else "-" + damage)
+      try:
+        agent = model_agent(config, params, name=name, damage=damage)  # refuses 'token' for networks without tokens
+        agent.check_ratios(args.mask_ratios)
+      except ValueError as error:
+        parser.error(f"--damage {damage}: {error}")
+      agents.append(agent)
   out_dir = args.out_dir or os.path.join("runs", "closed_loop", f"{args.suite}_{time.strftime('%Y%m%d_%H%M%S')}")
   out = run_closed_loop(agents, get_suite(args.suite), args.world, args.mask_ratios, args.repeats, out_dir,
                         args.gif_routes, verbose=not args.quiet)

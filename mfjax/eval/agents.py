@@ -19,12 +19,16 @@ is a dict of [B, ...] arrays for GIFs; an agent without a network returns {}.
 * `ExpertAgent`: the sim's privileged autopilot, `env_state.info['expert_action']`
   on every frame (20 Hz, no sensors; it needs the env built with
   compute_expert=True, which `uses_expert` asks for).
-* `ModelAgent(config)`: any `mfjax.configs` variant, including the baselines
+* `ModelAgent(config, damage='patch')`: any `mfjax.configs` variant, including the baselines
   `transfuser`, `latent_transfuser` and `image_only`. On each decision (every 2nd frame, TransFuser's
-  action repeat) it applies episode-mode sensor damage at the route's mask
-  ratio (`sensing.damage_patches`, patch side 8 * model.patch_size, key from
-  the route's key). It then runs `build_model(config).apply(params, SensorInput)`
-  in driving mode and keeps the predicted waypoints [T, 2] (vehicle frame,
+  action repeat) it applies its damage mode (`mfjax.sensors.damage.DAMAGE_MODES`,
+  static: one per agent, so one per evaluation) in episode mode at the
+  route's mask ratio (`sensing.route_damage`, patch side 8 * model.patch_size,
+  key from the route's key): blanked camera / BEV patches and the LiDAR
+  points inside them, a dropped sensor, or, for 'token' (token models only),
+  MAE masking of the joint tokens. It then runs
+  `build_model(config).apply(params, SensorInput)` in driving mode and keeps
+  the predicted waypoints [T, 2] (vehicle frame,
   x forward, y left). On every frame `mfjax.control.agent_step` turns them into
   controls; the controller itself skips the odd frames (it repeats its stored
   action). Non-finite predictions (NaN params) give a full brake.
@@ -44,7 +48,8 @@ import jax.numpy as jnp
 
 from mfjax.configs import Config
 from mfjax.control import ControllerConfig, ControllerState, agent_step, init_controller
-from mfjax.eval.sensing import damage_patches
+from mfjax.eval.sensing import check_token_ratios, route_damage, token_segments
+from mfjax.sensors.damage import TOKEN_MODES, check_damage
 from mfjax.models import build_model
 from mfjax.types import SensorInput
 
@@ -128,7 +133,7 @@ class ModelAgentState:
   controller: ControllerState
   waypoints: jax.Array  # [T, 2] m, vehicle frame (x forward, y left), the latest prediction
   damage_key: jax.Array  # [2] uint32, the route's sensor-damage key (episode mode)
-  mask_ratio: jax.Array  # [] float32, fraction of camera and BEV patches blanked
+  mask_ratio: jax.Array  # [] float32, the damage ratio (patches or tokens, by the agent's damage mode)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,9 +144,20 @@ class ModelAgent:
   controller: ControllerConfig = ControllerConfig()
   name: str = "model"
   params: Any = dataclasses.field(default=None, compare=False, hash=False, repr=False)
+  damage: str = "patch"  # a mode of mfjax.sensors.damage.DAMAGE_MODES, applied at each route's mask ratio
 
   uses_sensors: ClassVar[bool] = True
   uses_expert: ClassVar[bool] = False
+
+  def __post_init__(self):
+    check_damage(self.damage)
+    if self.damage in TOKEN_MODES:
+      token_segments(self.config)  # raises for networks without joint tokens
+
+  def check_ratios(self, ratios) -> None:
+    """Raises ValueError for ratios the damage mode cannot apply ('token': one must stay visible)."""
+    if self.damage in TOKEN_MODES:
+      check_token_ratios(self.config, ratios)
 
   @property
   def decision_frames(self) -> int:
@@ -161,18 +177,17 @@ class ModelAgent:
     return ModelAgentState(controller=init_controller(self.controller), waypoints=jnp.zeros((steps, 2), jnp.float32),
                            damage_key=jax.random.fold_in(rng, 0xDA4A6E), mask_ratio=jnp.asarray(mask_ratio, jnp.float32))
 
-  def inputs(self, state: ModelAgentState, obs: dict) -> tuple[SensorInput, jax.Array, jax.Array]:
-    """[B] observations -> (damaged SensorInput, image mask [B, h, w], BEV mask [B, s, s])."""
-    image, bev, image_mask, bev_mask = jax.vmap(damage_patches, in_axes=(0, 0, 0, 0, None))(
-        state.damage_key, obs["pixels/camera"], obs["lidar/bev"], state.mask_ratio, self.patch_px)
-    inputs = SensorInput(image=image, lidar_bev=bev, target_point=obs["target_point"],
-                         lidar_points=obs["lidar/points"], lidar_valid=obs["lidar/valid"])
-    return inputs, image_mask, bev_mask
+  def inputs(self, state: ModelAgentState, obs: dict):
+    """[B] observations -> (damaged SensorInput, image mask [B, h, w], BEV mask [B, s, s], token_keep [B, N] or None)."""
+    clean = SensorInput(image=obs["pixels/camera"], lidar_bev=obs["lidar/bev"], target_point=obs["target_point"],
+                        lidar_points=obs["lidar/points"], lidar_valid=obs["lidar/valid"])
+    return route_damage(state.damage_key, clean, state.mask_ratio, self.damage, self.config)
 
   def decide(self, params, state: ModelAgentState, obs: dict) -> tuple[ModelAgentState, dict]:
     """One network call on the batch: obs leaves [B, ...] (keys of `sensing.make_route_sensor_fn`)."""
-    inputs, _, _ = self.inputs(state, obs)
-    predictions, _ = build_model(self.config).apply(params, inputs)
+    inputs, _, _, keep = self.inputs(state, obs)
+    extra = {} if keep is None else {"token_keep": keep}
+    predictions, _ = build_model(self.config).apply(params, inputs, **extra)
     waypoints = predictions.waypoints.astype(jnp.float32)  # [B, T, 2]
     outputs = {
         "image": inputs.image,  # [B, H, W, 3], as the network saw it (damaged)
@@ -191,9 +206,10 @@ class ModelAgent:
     return jnp.stack([steer, throttle, brake]), state.replace(controller=controller)
 
 
-def model_agent(config: Config, params: Any, controller: ControllerConfig = ControllerConfig(), name: str = "model") -> ModelAgent:
+def model_agent(config: Config, params: Any, controller: ControllerConfig = ControllerConfig(), name: str = "model",
+                damage: str = "patch") -> ModelAgent:
   """A `ModelAgent` holding `params` (from `mfjax.train.load_run` or `build_model(config).init`)."""
-  return ModelAgent(config=config, controller=controller, name=name, params=params)
+  return ModelAgent(config=config, controller=controller, name=name, params=params, damage=damage)
 
 
 AGENTS = ("expert", "model", "scripted")

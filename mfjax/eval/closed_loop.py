@@ -276,6 +276,7 @@ def evaluate(agent, suite: Suite, mask_ratio: float | Sequence[float] = 0.0, rep
   ratios = [float(mask_ratio)] if np.ndim(mask_ratio) == 0 else [float(r) for r in mask_ratio]
   params = agent.params if params is None else params
   batch = episodes(suite, world, ratios, repeats)
+  getattr(agent, "check_ratios", lambda _: None)(ratios)  # e.g. 'token' damage must leave a token visible
   decision_s = agent.decision_frames * world.dt
   chunk = max(record_every, int(round(chunk_s / decision_s)) // record_every * record_every)
   record = tuple(int(i) for i in record)
@@ -321,6 +322,7 @@ def agent_description(agent) -> dict:
   if agent.model_config is not None:
     desc["config"] = agent.model_config.name
     desc["controller"] = dataclasses.asdict(agent.controller)
+    desc["damage"] = agent.damage
   return desc
 
 

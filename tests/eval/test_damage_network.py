@@ -1,0 +1,99 @@
+"""Damage reaches the network: token masking at test time is MAE's, pillars see LiDAR damage, TransFuser refuses tokens.
+
+Tiny preset, one jitted forward per network, shared through module fixtures.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mfjax.configs import get_config
+from mfjax.eval import ModelAgent
+from mfjax.eval.sensing import route_damage, token_segments
+from mfjax.models import build_model, num_tokens
+from mfjax.models.lidar_encoder import bev_histogram
+from mfjax.sensors.damage import keep_from_noise
+from mfjax.synthetic import random_batch
+
+RATIO = 0.5
+
+
+def _init(config, inputs):
+  rngs = {"params": jax.random.key(1), "masking": jax.random.key(2)}
+  return jax.jit(build_model(config).init)(rngs, inputs)
+
+
+@pytest.fixture(scope="module")
+def token_model():
+  config = get_config("tiny")
+  inputs, _ = random_batch(jax.random.key(0), config, 2)
+  return config, inputs, _init(config, inputs)
+
+
+def test_test_time_token_masking_is_mae_masking_and_its_attention_is_sown(token_model, tmp_path):
+  """token_keep (traced count, every token encoded, attention to visible keys) = MAE's removal at a static ratio."""
+  from mfjax.viz.attention import default_queries, joint_attention, plot_attention
+
+  config, inputs, params = token_model
+  model = build_model(config)
+  noise = jax.random.uniform(jax.random.key(4), (2, num_tokens(config)))
+  keep = keep_from_noise(noise, jnp.float32(RATIO), token_segments(config))  # [B, N]
+  attention, predictions = joint_attention(config, params, inputs, keep)  # the sown path, with token_keep
+  expected, _ = jax.jit(lambda p, x, n: model.apply(p, x, RATIO, mask_noise=n))(params, inputs, noise)
+  for name in ("waypoints", "depth", "bev"):  # the waypoint GRU, image and BEV heads all read the restored tokens
+    np.testing.assert_allclose(np.asarray(getattr(predictions, name)), np.asarray(getattr(expected, name)), atol=2e-5)
+
+  # The shared ViT's head-averaged attention: [B, layers, N, N], rows sum to 1, removed keys get exactly 0.
+  n = num_tokens(config)
+  attention = np.asarray(attention)
+  assert attention.shape == (2, config.model.vit_layers, n, n)
+  np.testing.assert_allclose(attention.sum(-1), 1.0, atol=1e-5)
+  removed = ~np.asarray(keep)[:, None, None, :].repeat(n, 2).repeat(config.model.vit_layers, 1)
+  np.testing.assert_array_equal(attention[removed], 0.0)
+  path = plot_attention(config, np.asarray(inputs.image[0]), np.asarray(inputs.lidar_bev[0]), attention[0, -1],
+                        default_queries(config), str(tmp_path / "attention.png"))
+  assert (tmp_path / "attention.png").stat().st_size > 1000 and path.endswith("attention.png")
+
+
+def test_agent_token_damage_keeps_the_ratios_count_per_route(token_model):
+  config, inputs, _ = token_model
+  keys = jax.random.split(jax.random.key(9), 2)
+  out, _, _, keep = jax.jit(lambda k, x, r: route_damage(k, x, r, "token", config))(keys, inputs, jnp.array([0.0, 0.75]))
+  n = num_tokens(config)
+  assert np.asarray(keep).sum(1).tolist() == [n, int(n * 0.25)]
+  np.testing.assert_array_equal(np.asarray(out.image), np.asarray(inputs.image))  # sensors intact
+
+
+def test_token_damage_is_refused_for_networks_without_tokens():
+  with pytest.raises(ValueError, match="joint tokens of a token model"):
+    ModelAgent(get_config("tiny", "transfuser"), damage="token")
+  with pytest.raises(ValueError, match="nothing would be visible"):
+    ModelAgent(get_config("tiny"), damage="token").check_ratios([0.99])
+  with pytest.raises(ValueError, match="damage must be one of"):
+    ModelAgent(get_config("tiny"), damage="blur")
+  ModelAgent(get_config("tiny", "transfuser"), damage="camera_drop").check_ratios([0.99])  # sensor modes apply
+
+
+def test_pillar_encoder_sees_lidar_damage():
+  """With lidar.encoder=pillars, blanked patches lose their points, and the waypoints change."""
+  config = get_config("tiny", overrides=["lidar.encoder=pillars"])
+  inputs, _ = random_batch(jax.random.key(0), config, 1)
+  points = np.asarray(inputs.lidar_points).copy()
+  points[..., 0] = np.abs(points[..., 0]) % 32.0  # in the grid's 0-32 m
+  points[..., 1] = np.clip(points[..., 1], -15.9, 15.9)
+  inputs = inputs.replace(lidar_points=jnp.asarray(points))
+  inputs = inputs.replace(lidar_bev=bev_histogram(inputs.lidar_points, inputs.lidar_valid, config.lidar))
+  params = _init(config, inputs)
+  keys = jax.random.split(jax.random.key(3), 1)
+  batch = [inputs]
+  for damage in ("patch_lidar", "lidar_drop"):
+    batch.append(route_damage(keys, inputs, jnp.array([RATIO]), damage, config)[0])
+  # The BEV histogram alone blanked (points intact): the pillar net does not read it, so nothing changes.
+  batch.append(inputs.replace(lidar_bev=jnp.zeros_like(inputs.lidar_bev)))
+  stacked = jax.tree.map(lambda *xs: jnp.concatenate(xs), *batch)
+  assert int(stacked.lidar_valid[1].sum()) < int(stacked.lidar_valid[0].sum()) and not stacked.lidar_valid[2].any()
+  waypoints = np.asarray(jax.jit(lambda p, x: build_model(config).apply(p, x)[0].waypoints)(params, stacked))
+  assert np.abs(waypoints[1] - waypoints[0]).max() > 1e-4  # patch_lidar reached the pillars
+  assert np.abs(waypoints[2] - waypoints[0]).max() > 1e-4  # so did the empty LiDAR
+  np.testing.assert_allclose(waypoints[3], waypoints[0], atol=1e-6)
