@@ -2,6 +2,15 @@
 
     python -m experiments.bench_model                       # cpu and paper presets
     python -m experiments.bench_model --presets cpu --batch 16
+    python -m experiments.bench_model --variants                  # every row of mfjax.configs.VARIANTS, cpu + paper
+    python -m experiments.bench_model --variants maskfuser transfuser --presets cpu
+
+With --variants (none named = all), one table instead, per preset and
+variant: parameters of the driving path and in total (with the MAE decoder;
+`mfjax.models.variant_table`), the GFLOP per frame XLA's cost analysis counts
+for the driving forward pass (mask ratio 0, every head, at batch 1), and its
+latency (median of --repeats calls) at batch 1 and 16. The weights are random
+(drawn on the host from the parameter shapes), which does not change the work.
 
 For each preset it times, after a warm-up compile, the driving forward pass
 (mask_ratio 0), the imitation gradient (all losses, no masking) and the
@@ -45,12 +54,71 @@ def bench_preset(name: str, batch: int, repeats: int, peak: float) -> list[dict]
   return rows
 
 
+def random_params(config, inputs):
+  """Parameters of `build_model(config)` with the right shapes, drawn on the host (no init compile)."""
+  import numpy as np
+
+  from mfjax.models import build_model
+
+  rngs = {"params": jax.random.key(0), "masking": jax.random.key(1)}
+  shapes = jax.eval_shape(lambda x: build_model(config).init(rngs, x), inputs)
+  gen = np.random.default_rng(0)
+  return jax.tree.map(lambda s: jax.numpy.asarray(0.02 * gen.standard_normal(s.shape), s.dtype), shapes)
+
+
+def bench_variants(preset: str, variants, repeats: int, batches=(1, 16)) -> list[dict]:
+  """One row per variant: params (driving, total), GFLOP per frame, ms per call at each batch."""
+  from mfjax.models import build_model, variant_table
+  from mfjax.synthetic import random_sensor_input
+
+  rows = []
+  for row in variant_table(preset, variants):
+    config = get_config(preset, row["variant"])
+    model = build_model(config)
+    forward = jax.jit(lambda p, x: model.apply(p, x)[0])
+    params = None
+    for batch in batches:
+      inputs = random_sensor_input(jax.random.key(batch), config, batch)
+      params = random_params(config, inputs) if params is None else params
+      compiled, flops = benchmarking.compile_with_flops(forward, params, inputs)
+      seconds = benchmarking.median(benchmarking.time_calls(compiled, params, inputs, repeats=repeats))
+      row[f"ms_b{batch}"] = 1e3 * seconds
+      if batch == batches[0]:
+        row["gflop_per_frame"] = flops / 1e9 / batch
+    rows.append(dict(row, preset=preset))
+    print(_variant_line(rows[-1], batches), flush=True)
+  return rows
+
+
+def _variant_header(batches) -> str:
+  return (f"{'preset':6} {'variant':20} {'paper table':15} {'driving M':>9} {'total M':>8} {'GFLOP/frame':>11} "
+          + " ".join(f"{f'ms b={b}':>10}" for b in batches))
+
+
+def _variant_line(r: dict, batches) -> str:
+  return (f"{r['preset']:6} {r['variant']:20} {r['tables']:15} {r['driving_params'] / 1e6:9.2f} "
+          f"{r['total_params'] / 1e6:8.2f} {r['gflop_per_frame']:11.3f} "
+          + " ".join(f"{r[f'ms_b{b}']:10.1f}" for b in batches))
+
+
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--presets", default="cpu,paper", help="comma-separated presets")
+  parser.add_argument("--variants", nargs="*", default=None, help="variant table mode: these variants (none = all)")
   parser.add_argument("--batch", type=int, default=0, help="batch size (default: 16 for cpu/tiny, 1 for paper)")
   parser.add_argument("--repeats", type=int, default=5, help="timed calls per case (median reported)")
   args = parser.parse_args()
+  if args.variants is not None:
+    from mfjax.configs import VARIANTS
+
+    unknown = [v for v in args.variants if v not in VARIANTS]
+    if unknown:
+      parser.error(f"unknown variants {unknown}; choose from {', '.join(VARIANTS)}")
+    print(f"devices: {jax.devices()}; driving forward, random weights, median of {args.repeats} calls")
+    print(_variant_header((1, 16)))
+    for name in args.presets.split(","):
+      bench_variants(name, args.variants or None, args.repeats)
+    return
   peak = benchmarking.matmul_peak_flops()
   print(f"devices: {jax.devices()}  fp32 matmul peak (2048^2, median): {peak / 1e9:.1f} GFLOP/s")
   print(f"{'preset':7} {'case':22} {'batch':>5} {'params':>8} {'ms (median)':>12} {'GFLOP':>9} {'GFLOP/s':>9} {'of peak':>8}")
