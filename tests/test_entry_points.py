@@ -37,6 +37,7 @@ HELP_MODULES = [
     "experiments.train",
     "experiments.record_dataset",
     "experiments.bench_train",
+    "experiments.attention",
     "mfjax.sim.evaluate",
     "mfjax.sim.render",
 ]

@@ -3,12 +3,13 @@
 Shape letters: B batch, L query tokens, M key/value tokens, N heads, H head
 width, D model width.
 
-Attention maps: when the 'attention' collection is mutable
-(`apply(..., mutable=['attention'])`), every `MultiHeadAttention` computes its
-softmax weights explicitly, sows their mean over heads as
-`attention/.../weights` [B, L, M] (each row sums to 1) and uses those same
-weights for its output; otherwise it calls `jax.nn.dot_product_attention`.
-Both paths compute the same output (to float rounding).
+Attention maps: when the 'intermediates' collection is mutable
+(`apply(..., mutable=['intermediates'])`; `init` keeps it immutable, so the
+parameter tree is unchanged), every `MultiHeadAttention` computes its softmax
+weights explicitly, sows their mean over heads as `intermediates/.../weights`
+[B, L, M] (each row sums to 1) and uses those same weights for its output;
+otherwise it calls `jax.nn.dot_product_attention`. Both paths compute the same
+output (to float rounding).
 """
 
 from __future__ import annotations
@@ -44,12 +45,12 @@ class MultiHeadAttention(nn.Module):
     k_BxMxNxH = dense("key")(context_BxMxD)
     v_BxMxNxH = dense("value")(context_BxMxD)
     mask = None if mask_BxLxM is None else mask_BxLxM[:, None, :, :]  # [B, 1, L, M]
-    if self.is_mutable_collection("attention"):
+    if self.is_mutable_collection("intermediates"):
       logits_BxNxLxM = jnp.einsum("blnh,bmnh->bnlm", q_BxLxNxH, k_BxMxNxH) / jnp.sqrt(head_dim).astype(q_BxLxNxH.dtype)
       if mask is not None:
         logits_BxNxLxM = jnp.where(mask, logits_BxNxLxM, jnp.finfo(logits_BxNxLxM.dtype).min)
       weights_BxNxLxM = jax.nn.softmax(logits_BxNxLxM.astype(jnp.float32), axis=-1).astype(v_BxMxNxH.dtype)
-      self.sow("attention", "weights", weights_BxNxLxM.mean(axis=1))  # [B, L, M], mean over heads
+      self.sow("intermediates", "weights", weights_BxNxLxM.mean(axis=1))  # [B, L, M], mean over heads
       out_BxLxNxH = jnp.einsum("bnlm,bmnh->blnh", weights_BxNxLxM, v_BxMxNxH)
     else:
       out_BxLxNxH = jax.nn.dot_product_attention(q_BxLxNxH, k_BxMxNxH, v_BxMxNxH, mask=mask)

@@ -58,7 +58,7 @@ def augment_inputs(inputs: SensorInput, rng: jax.Array, sample_ids: jax.Array, r
   damage is not an input damage: the update masks the tokens instead.
   """
   keys = jax.vmap(lambda i: jax.random.fold_in(rng, i))(sample_ids)
-  return damage_inputs(keys, inputs, ratio, patch_px, lidar, damage, mode="episode")[0]
+  return damage_inputs(keys, inputs, ratio, patch_px, lidar, damage, mode="frame", frame=0)[0]  # key fold_in(k, 0), as before
 
 
 def all_finite(tree) -> jax.Array:

@@ -4,7 +4,7 @@
     plot_attention(config, image, lidar_bev, attention[0, -1], queries, "attention.png")
 
 The weights are the ones the network used: `MultiHeadAttention` sows the
-head-averaged softmax of every block into the 'attention' collection
+head-averaged softmax of every block into the 'intermediates' collection
 (`mfjax.layers.attention`), and this module only reads them. Row q of a
 block's [N, N] map is how query token q spreads its attention over the
 joint sequence: the first ih * iw keys are the image tokens (row-major over
@@ -32,11 +32,11 @@ from mfjax.models.maskfuser import TRUNK_STRIDE, token_grids  # noqa: E402
 
 
 def encoder_attention(state: dict, config: Config) -> jax.Array:
-  """[B, layers, N, N] head-averaged attention of the shared ViT's blocks, from an apply's 'attention' collection."""
+  """[B, layers, N, N] head-averaged attention of the shared ViT's blocks, from an apply's 'intermediates' collection."""
   if config.model.architecture != "maskfuser" or config.model.late_fusion != "vit_shared":
     raise ValueError(f"joint-token attention needs the shared ViT (late_fusion 'vit_shared'); {config.name!r} has "
                      f"architecture {config.model.architecture!r}, late_fusion {config.model.late_fusion!r}")
-  blocks = state["attention"]["encoder"]["encoder"]
+  blocks = state["intermediates"]["encoder"]["encoder"]
   weights = [blocks[f"block_{i}"]["attention"]["weights"][0] for i in range(config.model.vit_layers)]
   return jax.numpy.stack(weights, axis=1)
 
@@ -49,7 +49,7 @@ def joint_attention(config: Config, params, inputs, token_keep=None):
 
   @jax.jit
   def run(params, inputs, token_keep):
-    (predictions, _), state = model.apply(params, inputs, token_keep=token_keep, mutable=["attention"])
+    (predictions, _), state = model.apply(params, inputs, token_keep=token_keep, mutable=["intermediates"])
     return encoder_attention(state, config), predictions
 
   return run(params, inputs, token_keep)

@@ -97,3 +97,11 @@ def test_pillar_encoder_sees_lidar_damage():
   assert np.abs(waypoints[1] - waypoints[0]).max() > 1e-4  # patch_lidar reached the pillars
   assert np.abs(waypoints[2] - waypoints[0]).max() > 1e-4  # so did the empty LiDAR
   np.testing.assert_allclose(waypoints[3], waypoints[0], atol=1e-6)
+
+
+def test_closed_loop_cli_names_bad_damage_modes(capsys):
+  from experiments import closed_loop
+
+  with pytest.raises(SystemExit) as exit:
+    closed_loop.main(["--damage", "patch,mud"])
+  assert exit.value.code == 2 and "camera_drop" in capsys.readouterr().err  # the choices are listed
