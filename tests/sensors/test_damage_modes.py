@@ -99,8 +99,9 @@ def test_labels_are_not_an_input_of_the_damage(clean):
 
   inputs, labels = clean
   before = jax.tree.map(np.asarray, labels)
+  augment = jax.jit(augment_inputs, static_argnums=(3, 4, 5, 6))
   for mode in ("patch", "camera_drop", "lidar_drop"):
-    out = augment_inputs(inputs, jax.random.key(1), jnp.arange(BATCH), RATIO, PATCH, mode, CONFIG.lidar)
+    out = augment(inputs, jax.random.key(1), jnp.arange(BATCH), RATIO, PATCH, mode, CONFIG.lidar)
     assert type(out) is type(inputs)
     np.testing.assert_array_equal(np.asarray(out.target_point), np.asarray(inputs.target_point))
   jax.tree.map(np.testing.assert_array_equal, jax.tree.map(np.asarray, labels), before)
