@@ -17,6 +17,7 @@ from mfjax.sensors.damage import keep_from_noise
 from mfjax.synthetic import random_batch
 
 RATIO = 0.5
+BATCH_FN = jax.jit(random_batch, static_argnums=(1, 2))  # eager ops would each compile on their own
 
 
 def _init(config, inputs):
@@ -27,7 +28,7 @@ def _init(config, inputs):
 @pytest.fixture(scope="module")
 def token_model():
   config = get_config("tiny")
-  inputs, _ = random_batch(jax.random.key(0), config, 2)
+  inputs, _ = BATCH_FN(jax.random.key(0), config, 2)
   return config, inputs, _init(config, inputs)
 
 
@@ -38,7 +39,7 @@ def test_test_time_token_masking_is_mae_masking_and_its_attention_is_sown(token_
   config, inputs, params = token_model
   model = build_model(config)
   noise = jax.random.uniform(jax.random.key(4), (2, num_tokens(config)))
-  keep = keep_from_noise(noise, jnp.float32(RATIO), token_segments(config))  # [B, N]
+  keep = jax.jit(keep_from_noise, static_argnums=2)(noise, jnp.float32(RATIO), token_segments(config))  # [B, N]
   attention, predictions = joint_attention(config, params, inputs, keep)  # the sown path, with token_keep
   expected, _ = jax.jit(lambda p, x, n: model.apply(p, x, RATIO, mask_noise=n))(params, inputs, noise)
   for name in ("waypoints", "depth", "bev"):  # the waypoint GRU, image and BEV heads all read the restored tokens
@@ -78,20 +79,25 @@ def test_token_damage_is_refused_for_networks_without_tokens():
 def test_pillar_encoder_sees_lidar_damage():
   """With lidar.encoder=pillars, blanked patches lose their points, and the waypoints change."""
   config = get_config("tiny", overrides=["lidar.encoder=pillars"])
-  inputs, _ = random_batch(jax.random.key(0), config, 1)
+  inputs, _ = BATCH_FN(jax.random.key(0), config, 1)
   points = np.asarray(inputs.lidar_points).copy()
   points[..., 0] = np.abs(points[..., 0]) % 32.0  # in the grid's 0-32 m
   points[..., 1] = np.clip(points[..., 1], -15.9, 15.9)
   inputs = inputs.replace(lidar_points=jnp.asarray(points))
-  inputs = inputs.replace(lidar_bev=bev_histogram(inputs.lidar_points, inputs.lidar_valid, config.lidar))
+  inputs = inputs.replace(lidar_bev=jax.jit(bev_histogram, static_argnums=2)(inputs.lidar_points, inputs.lidar_valid,
+                                                                            config.lidar))
   params = _init(config, inputs)
-  keys = jax.random.split(jax.random.key(3), 1)
-  batch = [inputs]
-  for damage in ("patch_lidar", "lidar_drop"):
-    batch.append(route_damage(keys, inputs, jnp.array([RATIO]), damage, config)[0])
-  # The BEV histogram alone blanked (points intact): the pillar net does not read it, so nothing changes.
-  batch.append(inputs.replace(lidar_bev=jnp.zeros_like(inputs.lidar_bev)))
-  stacked = jax.tree.map(lambda *xs: jnp.concatenate(xs), *batch)
+
+  @jax.jit
+  def four(inputs, keys):
+    batch = [inputs]
+    for damage in ("patch_lidar", "lidar_drop"):
+      batch.append(route_damage(keys, inputs, jnp.array([RATIO]), damage, config)[0])
+    # The BEV histogram alone blanked (points intact): the pillar net does not read it, so nothing changes.
+    batch.append(inputs.replace(lidar_bev=jnp.zeros_like(inputs.lidar_bev)))
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs), *batch)
+
+  stacked = four(inputs, jax.random.split(jax.random.key(3), 1))
   assert int(stacked.lidar_valid[1].sum()) < int(stacked.lidar_valid[0].sum()) and not stacked.lidar_valid[2].any()
   waypoints = np.asarray(jax.jit(lambda p, x: build_model(config).apply(p, x)[0].waypoints)(params, stacked))
   assert np.abs(waypoints[1] - waypoints[0]).max() > 1e-4  # patch_lidar reached the pillars

@@ -22,17 +22,18 @@ CONFIG = get_config("tiny")
 PATCH = 8 * CONFIG.model.patch_size
 RATIO = 0.5
 BATCH = 2
+HISTOGRAM = jax.jit(bev_histogram, static_argnums=2)  # everything jitted: eager ops each compile on their own
 
 
 @pytest.fixture(scope="module")
 def clean():
-  inputs, labels = random_batch(jax.random.key(0), CONFIG, BATCH)
+  inputs, labels = jax.jit(random_batch, static_argnums=(1, 2))(jax.random.key(0), CONFIG, BATCH)
   points = np.asarray(inputs.lidar_points).copy()
   points[:, :, 0] = np.abs(points[:, :, 0]) % 40.0  # some points beyond the 32 m grid, most inside
   points = jnp.asarray(points)
   valid = jnp.asarray(np.arange(points.shape[1]) % 7 != 0)[None].repeat(BATCH, 0)  # padding points too
   inputs = inputs.replace(image=0.5 * inputs.image + 0.25, lidar_points=points, lidar_valid=valid,
-                          lidar_bev=bev_histogram(points, valid, CONFIG.lidar))  # the BEV the points give
+                          lidar_bev=HISTOGRAM(points, valid, CONFIG.lidar))  # the BEV the points give
   return inputs, labels
 
 
@@ -83,7 +84,7 @@ def test_mode_damages_exactly_its_sensors(clean, damaged, mode):
   np.testing.assert_array_equal(out.lidar_points[removed], 0.0)
   np.testing.assert_array_equal(out.lidar_points[~removed], points[~removed])
   # What the pillar net reads equals what the histogram shows.
-  np.testing.assert_array_equal(np.asarray(bev_histogram(out.lidar_points, out.lidar_valid, CONFIG.lidar)), out.lidar_bev)
+  np.testing.assert_array_equal(np.asarray(HISTOGRAM(out.lidar_points, out.lidar_valid, CONFIG.lidar)), out.lidar_bev)
   if mode in ("patch", "patch_camera", "patch_lidar", "camera_drop", "lidar_drop"):
     assert (image_mask.any() or bev_mask.any())
   if mode == "camera_drop":
@@ -111,8 +112,9 @@ def test_patch_mode_is_todays_mask_patches(clean, damaged):
   inputs, _ = clean
   keys = jax.random.split(jax.random.key(5), BATCH)
   out, image_mask, bev_mask = damaged["patch"]
+  one = jax.jit(lambda k, im, bev: mask_patches(k, im, bev, RATIO, PATCH, mode="episode"))
   for b in range(BATCH):
-    image, bev, im, bm = mask_patches(keys[b], inputs.image[b], inputs.lidar_bev[b], RATIO, PATCH, mode="episode")
+    image, bev, im, bm = one(keys[b], inputs.image[b], inputs.lidar_bev[b])
     np.testing.assert_array_equal(np.asarray(im), image_mask[b])
     np.testing.assert_array_equal(np.asarray(bm), bev_mask[b])
     np.testing.assert_array_equal(np.asarray(image), out.image[b])
@@ -122,11 +124,11 @@ def test_patch_mode_is_todays_mask_patches(clean, damaged):
 @pytest.mark.parametrize("segments", [(12,), (4, 8)])
 def test_token_keep_is_maes_kept_set(ratio, segments):
   noise = jax.random.uniform(jax.random.key(3), (3, sum(segments)))
-  keep = np.asarray(keep_from_noise(noise, jnp.float32(ratio), segments))  # traced ratio
+  keep = np.asarray(jax.jit(keep_from_noise, static_argnums=2)(noise, jnp.float32(ratio), segments))  # traced ratio
+  masking = jax.jit(lambda tokens, n: random_masking(None, tokens, ratio, n)[1])
   start = 0
   for length in segments:
-    tokens = jnp.zeros((3, length, 1))
-    _, mask, _ = random_masking(None, tokens, ratio, noise[:, start:start + length])
+    mask = masking(jnp.zeros((3, length, 1)), noise[:, start:start + length])
     np.testing.assert_array_equal(keep[:, start:start + length], np.asarray(mask) == 0)
     assert (keep[:, start:start + length].sum(1) == int(length * (1 - ratio))).all()
     start += length
