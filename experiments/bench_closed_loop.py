@@ -1,59 +1,112 @@
-"""Closed-loop speed: sim-s per wall-s of a suite with the cpu-preset model, and where a decision's time goes.
+"""Closed-loop speed: the fixed batch against the slot pool on a whole suite with the shipped model.
 
-    python -m experiments.bench_closed_loop                        # longset6, cpu world, cpu model, 4 mask ratios
-    python -m experiments.bench_closed_loop --suite smoke --mask_ratios 0 --decisions 10
+    python -m experiments.bench_closed_loop                  # longset6 x 4 mask ratios, embedded model, both in full
+    python -m experiments.bench_closed_loop --old chunks     # the fixed batch timed over a few chunks only
+    python -m experiments.bench_closed_loop --suite smoke --mask_ratios 0 --slots 1 --split
 
-Random-init params (speed does not depend on the weights). Every part is
-jitted on its own over the whole batch (mask ratios x repeats x routes):
-sensors (camera + LiDAR), model (sensor damage + the network), controller
-and sim (2 frames of PID + env.step), and the fused loop. Each is reported as
-the median over --trials of the ms per decision. It also prints the
-worst-case wall time of a full evaluation (every route timing out).
+Runs `evaluate` twice on the same episodes (mask ratios x repeats x routes)
+with the embedded model (`mfjax/assets/cpu_imitation`, or --checkpoint):
+
+  * old: `slots=None`, one slot per episode, no refills; the batch runs
+    until its last episode ends;
+  * new: `slots=B` (--slots), ended episodes replaced by pending ones
+    between chunks.
+
+Per mode it prints the median wall seconds of a chunk, env-s per wall-s
+(B x simulated s per wall s: every slot, live or dead, costs the same
+network time), route-s per wall-s (the episodes' own simulated driving per
+wall second, over the whole run), the wall time of the evaluation, and the
+dead fraction (the share of slot-seconds, hence of network time, spent on
+slots whose episode had ended). `--old chunks` times only --old_chunks
+chunks of the fixed batch and gives its wall time as (median chunk) x (its
+chunk count), which is exact from the new run's per-episode end times
+because results do not depend on the slot count. With `--old full` it also
+counts the episodes whose results differ between the two modes.
+`--split` adds `time_split`'s sensors / model / controller+sim split.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 
 
 def main(argv=None) -> dict:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--suite", default="longset6")
   parser.add_argument("--world", default="cpu")
-  parser.add_argument("--config", default="cpu", help="model preset")
-  parser.add_argument("--variant", default="maskfuser")
+  parser.add_argument("--checkpoint", default=None, help="exported model or run dir (default: the embedded model)")
   parser.add_argument("--mask_ratios", default="0,0.25,0.5,0.75")
   parser.add_argument("--repeats", type=int, default=1)
-  parser.add_argument("--decisions", type=int, default=20, help="decisions per timed call")
+  parser.add_argument("--slots", type=int, default=None, help="B of the pool (default: closed_loop.DEFAULT_SLOTS)")
+  parser.add_argument("--chunk_s", type=float, default=5.0)
+  parser.add_argument("--old", choices=("full", "chunks"), default="full")
+  parser.add_argument("--old_chunks", type=int, default=3, help="timed chunks of the fixed batch with --old chunks")
+  parser.add_argument("--split", action="store_true", help="also time sensors / model / controller+sim apart")
+  parser.add_argument("--decisions", type=int, default=20, help="decisions per timed call of --split")
   parser.add_argument("--trials", type=int, default=3)
+  parser.add_argument("--quiet", action="store_true")
   args = parser.parse_args(argv)
 
   import jax
+  import numpy as np
 
-  from mfjax.configs import get_config
-  from mfjax.eval import get_suite, model_agent, time_split
-  from mfjax.eval.closed_loop import worst_case_wall_s
-  from mfjax.models import build_model
-  from mfjax.synthetic import random_batch
+  from mfjax.eval import evaluate, get_suite, model_agent, time_split
+  from mfjax.eval.closed_loop import DEFAULT_SLOTS
+  from mfjax.train.export import EMBEDDED_MODEL, load_model
 
-  config = get_config(args.config, args.variant)
-  inputs, _ = random_batch(jax.random.key(0), config, batch_size=1)
-  params = jax.jit(build_model(config).init)({"params": jax.random.key(1), "masking": jax.random.key(2)}, inputs)
-  agent = model_agent(config, params)
+  config, params, label = load_model(args.checkpoint or EMBEDDED_MODEL)
+  agent = model_agent(config, params, name=label)
   suite = get_suite(args.suite)
   ratios = [float(x) for x in args.mask_ratios.split(",")]
-  split = time_split(agent, suite, ratios, args.repeats, args.world, decisions=args.decisions, trials=args.trials)
-  print(f"devices {jax.devices()}  suite {suite.tag}  world {args.world}  model {args.config}/{args.variant}  "
-        f"batch {split['batch']} (ratios {ratios} x repeats {args.repeats})")
-  print(f"per decision ({split['decision_s']:.2f} s of sim), ms for the whole batch, median of {args.trials}:")
-  for key in ("sensors_ms", "model_ms", "control_sim_ms"):
-    print(f"  {key[:-3]:12s} {split[key]:8.1f} ms  ({100 * split['fraction'][key]:.0f} %)")
-  print(f"  {'sum':12s} {split['parts_sum_ms']:8.1f} ms;  fused loop {split['fused_ms']:.1f} ms "
-        f"({split['per_route_ms']:.1f} ms per route)")
-  print(f"sim-s per wall-s (all envs): {split['env_sim_s_per_wall_s']:.2f}")
-  worst = worst_case_wall_s(suite, args.world, len(ratios), args.repeats, split["per_route_ms"], split["decision_s"])
-  print(f"worst case (every route times out): {worst / 60:.1f} min")
-  return split
+  slots = DEFAULT_SLOTS if args.slots is None else args.slots
+  common = dict(chunk_s=args.chunk_s, verbose=not args.quiet)
+  print(f"devices {jax.devices()}  suite {suite.tag}  world {args.world}  model {label} ({config.name})  "
+        f"ratios {ratios} x repeats {args.repeats}", flush=True)
+
+  new = evaluate(agent, suite, ratios, args.repeats, args.world, slots=slots, **common)
+  t = new["timing"]
+  end_times = np.array([r["end_time_s"] for r in new["routes"]])
+  route_s = float(end_times.sum())
+  old_chunks = math.ceil(float(end_times.max()) / t["chunk_s"] - 1e-6)
+  if args.old == "full":
+    old = evaluate(agent, suite, ratios, args.repeats, args.world, slots=None, **common)
+    o = old["timing"]
+    differ = sum(a != b for a, b in zip(old["routes"], new["routes"]))
+  else:
+    old = evaluate(agent, suite, ratios, args.repeats, args.world, slots=None, max_time_s=args.old_chunks * t["chunk_s"],
+                   chunk_s=args.chunk_s, verbose=False)
+    o = dict(old["timing"])
+    o["wall_s"] = old_chunks * float(np.median(o["chunk_wall_s"]))
+    o["chunks"], o["sim_s"] = old_chunks, old_chunks * t["chunk_s"]
+    o["route_sim_s_per_wall_s"] = route_s / o["wall_s"]
+    o["dead_fraction"] = 1.0 - route_s / (o["slots"] * o["sim_s"])
+    differ = None
+
+  def row(name, timing, note=""):
+    median = float(np.median(timing["chunk_wall_s"]))
+    print(f"  {name:18s} slots {timing['slots']:4d}  chunks {timing['chunks']:4d}  median chunk {median:7.2f} s  "
+          f"env-s/wall-s {timing['slots'] * timing['chunk_s'] / median:6.2f}  "
+          f"route-s/wall-s {timing['route_sim_s_per_wall_s']:6.2f}  wall {timing['wall_s']:7.1f} s  "
+          f"dead {100 * timing['dead_fraction']:4.1f} %{note}")
+
+  print(f"{len(end_times)} episodes, {route_s:.0f} s of driving (end times {end_times.min():.0f} to {end_times.max():.0f} s), "
+        f"chunk {t['chunk_s']:.1f} s; env-s/wall-s from the median chunk, the rest over the whole run:")
+  row("old (slots=None)", o, "" if args.old == "full" else f"  (wall = {old_chunks} x median of {args.old_chunks} timed chunks)")
+  row(f"new (slots={t['slots']})", t, f"  ({t['refills']} refills)")
+  speedup = o["wall_s"] / t["wall_s"]
+  print(f"speedup of the evaluation (route-s per wall-s, new / old): {speedup:.2f}x"
+        + ("" if differ is None else f";  episodes whose results differ between the modes: {differ}"))
+  out = {"old": o, "new": t, "speedup": speedup, "episodes_differing": differ}
+  if args.split:
+    split = time_split(agent, suite, ratios, args.repeats, args.world, decisions=args.decisions, trials=args.trials,
+                       slots=slots)
+    print(f"per decision ({split['decision_s']:.2f} s of sim) for a batch of {split['batch']}, median of {args.trials}:")
+    for key in ("sensors_ms", "model_ms", "control_sim_ms"):
+      print(f"  {key[:-3]:12s} {split[key]:8.1f} ms  ({100 * split['fraction'][key]:.0f} %)")
+    print(f"  fused loop {split['fused_ms']:.1f} ms ({split['per_route_ms']:.1f} ms per slot)")
+    out["split"] = split
+  return out
 
 
 if __name__ == "__main__":

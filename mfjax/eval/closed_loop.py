@@ -4,10 +4,29 @@
     result = evaluate(ExpertAgent(), get_suite("smoke"), mask_ratio=0.0, repeats=1, world="tiny")
     result["summary"]["0.0"]["ds"], result["routes"][0]["status"]
 
-Batch layout: B = mask ratios x repeats x routes, flattened in that order.
-Entry b is reset with `DrivingEnv.reset_to(suite.scenario_key(route, repeat),
-town, route, route_length_m=spec.length_m)`, so every mask ratio sees the
-same traffic, and it renders under its route's weather preset.
+Episodes: mask ratios x repeats x routes, flattened in that order (the
+episode index). Episode e is reset with `DrivingEnv.reset_to(
+suite.scenario_key(route, repeat), town, route, route_length_m=spec.length_m)`
+and `agent.init(fold_in(key, 1), ratio)`, so every mask ratio sees the same
+traffic; it renders under its route's weather preset. Everything an episode's
+reset reads is one row of `EpisodeInputs`, so its randomness depends on the
+episode alone, never on where or when it runs.
+
+The slot pool. A fixed batch of B slots (`slots`, default min(episodes, 48))
+runs a compiled chunk of decisions; between chunks the host harvests every
+slot whose episode has ended (or reached `max_time_s`) and refills it with
+the next pending episode: `Loop.refill` resets all B slots from their
+`EpisodeInputs` and keeps the fresh state only where the mask is set. Shapes
+never change, so the run compiles `run` once and `refill` once. Ended routes
+keep stepping until harvested with their progress, infractions and end time
+frozen by the sim (`infractions.update_infractions`, `world.step` only update
+while the status is RUNNING), so a result read at harvest equals the result
+at the end, and per-episode results do not depend on B or on the order.
+`slots=None` is the fixed batch without refills (B = every episode; the run
+lasts as long as the longest episode). The queue runs recorded episodes
+first (they take slots 0..R-1, which the compiled chunk records), then the
+others in episode order.
+
 The env is `DrivingEnv(world, split='eval')`. Its own observation is the
 cheap default (speed, target point, command). The camera and LiDAR are
 rendered by the loop (`sensing.make_route_sensor_fn`) only on decision
@@ -17,27 +36,28 @@ rendering inside env.step would cost twice as much.
 One decision = sensors (if the agent uses them), one batched `agent.decide`,
 then `agent.decision_frames` frames of per-route `agent.control` + `env.step`
 (vmapped). The body is a `lax.scan` over `chunk` decisions, jitted once per
-(agent, world, batch, chunk, recording) and cached. A Python loop calls it
-until every route has ended; fixed shapes throughout, and ended routes keep
-stepping with their progress and infractions frozen by the sim. Every route
-ends by its timeout (0.8 s/m * counted length + 5 s), so the loop
-terminates.
+(agent, world, chunk, recorded slots) and cached. Every route ends by its
+timeout (0.8 s/m * counted length + 5 s), so the loop terminates.
 
-Per route (`routes` in the result), with the leaderboard record names:
-rc, penalty, ds (`metrics.route_score`, with RC snapped to 100 within 10 m
-of the counted end), infractions {collisions_pedestrian, collisions_vehicle,
-collisions_layout, red_light, stop_infraction (always 0: the world has no stop
-signs), route_dev, vehicle_blocked, route_timeout}, outside_pct (% of the
-route passed outside the driving lanes or in a wrong lane, the leaderboard's
-`OutsideRouteLanesTest` percentage), outside_m and route_passed_m (its two
-metre counts), status (completed / deviated /
-blocked / timed_out, or running if the loop was cut short), end_time_s,
-driven_km (odometer) and completed_km (RC / 100 * counted length).
-Per mask ratio (`summary[str(ratio)]`): `metrics.aggregate` over the repeats.
-Timing (`timing`): compile_s; wall_s of the loop; env_sim_s_per_wall_s =
-B * simulated seconds / wall_s (every env, ended or not, costs the same);
-route_sim_s_per_wall_s = sum of route end times / wall_s (useful simulated
-driving). `time_split` times the separately jitted parts.
+Per route (`routes` in the result, in episode order), with the leaderboard
+record names: rc, penalty, ds (`metrics.route_score`, with RC snapped to 100
+within 10 m of the counted end), infractions {collisions_pedestrian,
+collisions_vehicle, collisions_layout, red_light, stop_infraction (always 0:
+the world has no stop signs), route_dev, vehicle_blocked, route_timeout},
+outside_pct (% of the route passed outside the driving lanes or in a wrong
+lane, the leaderboard's `OutsideRouteLanesTest` percentage), outside_m and
+route_passed_m (its two metre counts), status (completed / deviated /
+blocked / timed_out, or running if the episode was cut at `max_time_s`),
+end_time_s, driven_km (odometer) and completed_km (RC / 100 * counted
+length). Per mask ratio (`summary[str(ratio)]`): `metrics.aggregate` over
+the repeats. Timing (`timing`): compile_s; wall_s of the loop; slots (B),
+episodes, chunks, refills; env_sim_s_per_wall_s = B * simulated seconds /
+wall_s (every slot, live or not, costs the same network time);
+route_sim_s_per_wall_s = sum of episode end times / wall_s (useful simulated
+driving); dead_fraction = 1 - route-s / slot-s, the share of the network's
+work spent on slots whose episode had ended (or that were empty);
+chunk_wall_s, the wall seconds of each chunk. `time_split` times the
+separately jitted parts.
 """
 
 from __future__ import annotations
@@ -78,11 +98,45 @@ class LoopCarry:
 
 @dataclasses.dataclass(frozen=True)
 class Episode:
-  """One batch entry: a suite route in one repeat at one mask ratio."""
+  """One episode: a suite route in one repeat at one mask ratio (add per-episode fields here and in `inputs`)."""
 
   spec: Any  # suites.RouteSpec
   repeat: int
   mask_ratio: float
+
+
+@flax.struct.dataclass
+class EpisodeInputs:
+  """Everything a slot's reset reads, one row per episode (leaves [N] or [N, 2] for the keys)."""
+
+  key: jax.Array  # [N, 2] uint32, suite.scenario_key(route, repeat): the env's reset key
+  agent_key: jax.Array  # [N, 2] uint32, fold_in(key, 1): the agent's init key (sensor damage)
+  town: jax.Array  # [N] int32
+  route: jax.Array  # [N] int32
+  length_m: jax.Array  # [N] float32, the counted route length
+  mask_ratio: jax.Array  # [N] float32
+  conditions: jax.Array  # [N] int32, weather * 6 + daylight
+
+  def take(self, rows) -> "EpisodeInputs":
+    """The rows `rows` ([B] int), as numpy."""
+    return jax.tree.map(lambda x: np.asarray(x)[np.asarray(rows)], self)
+
+
+@jax.jit
+def _agent_keys(keys: jax.Array) -> jax.Array:
+  return jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
+
+
+def inputs(suite: Suite, batch: Sequence[Episode]) -> EpisodeInputs:
+  """The `EpisodeInputs` of `batch` (numpy leaves)."""
+  keys = np.stack([np.asarray(suite.scenario_key(ep.spec.index, ep.repeat)) for ep in batch])
+  agent_keys = np.asarray(_agent_keys(jnp.asarray(keys)))
+  return EpisodeInputs(
+      key=keys, agent_key=agent_keys, town=np.asarray([ep.spec.town for ep in batch], np.int32),
+      route=np.asarray([ep.spec.route for ep in batch], np.int32),
+      length_m=np.asarray([ep.spec.length_m for ep in batch], np.float32),
+      mask_ratio=np.asarray([ep.mask_ratio for ep in batch], np.float32),
+      conditions=np.asarray([ep.spec.conditions for ep in batch], np.int32))
 
 
 def as_world(world: WorldConfig | str) -> WorldConfig:
@@ -96,7 +150,11 @@ def eval_env(world: WorldConfig, compute_expert: bool) -> DrivingEnv:
 
 
 class Loop:
-  """The compiled pieces of one (agent, world, chunk, recording) combination; see the module docstring."""
+  """The compiled pieces of one (agent, world, chunk, recorded slots) combination; see the module docstring.
+
+  `record` are slot indices (the leading axis of the carry) whose frames
+  `run` returns every `record_every` decisions.
+  """
 
   def __init__(self, agent, world: WorldConfig, chunk: int, record: tuple[int, ...] = (), record_every: int = 1):
     if chunk < 1 or record_every < 1 or chunk % record_every:
@@ -106,6 +164,7 @@ class Loop:
     self.env = eval_env(world, agent.uses_expert)
     self.sensor_fn = (make_route_sensor_fn(SensorConfig(agent.model_config), world) if agent.uses_sensors else None)
     self.reset = jax.jit(self._reset)
+    self.refill = jax.jit(self._refill, static_argnames="initial_state_fn")
     self.observe = jax.jit(self._observe)
     self.decide = jax.jit(agent.decide)
     self.act = jax.jit(self._act)
@@ -128,10 +187,22 @@ class Loop:
     """Simulated seconds per decision."""
     return self.agent.decision_frames * self.world.dt
 
-  def _reset(self, keys, towns, routes, lengths, ratios, conditions, agent_keys) -> LoopCarry:
-    env_state = jax.vmap(self.env.reset_to)(keys, towns, routes, lengths)
-    agent_state = jax.vmap(self.agent.init)(agent_keys, ratios)
-    return LoopCarry(env_state=env_state, agent_state=agent_state, conditions=conditions)
+  def _reset(self, inputs: EpisodeInputs) -> LoopCarry:
+    """Fresh slots from their `EpisodeInputs` rows (leaves [B, ...])."""
+    env_state = jax.vmap(self.env.reset_to)(inputs.key, inputs.town, inputs.route, inputs.length_m)
+    agent_state = jax.vmap(self.agent.init)(inputs.agent_key, inputs.mask_ratio)
+    return LoopCarry(env_state=env_state, agent_state=agent_state, conditions=inputs.conditions)
+
+  def _refill(self, carry: LoopCarry, inputs: EpisodeInputs, fill: jax.Array, initial_state_fn=None) -> LoopCarry:
+    """carry with the slots where fill ([B] bool) is set replaced by fresh resets from `inputs`."""
+    fresh = self._reset(inputs)
+    if initial_state_fn is not None:
+      fresh = fresh.replace(env_state=jax.vmap(initial_state_fn)(fresh.env_state))
+
+    def pick(new, old):
+      return jnp.where(fill.reshape(fill.shape + (1,) * (new.ndim - 1)), new, old)
+
+    return jax.tree.map(pick, fresh, carry)
 
   def _observe(self, carry: LoopCarry) -> dict:
     if self.sensor_fn is None:
@@ -190,15 +261,11 @@ def episodes(suite: Suite, world: WorldConfig, mask_ratios: Sequence[float], rep
 
 def initial_carry(loop: Loop, suite: Suite, batch: Sequence[Episode],
                   initial_state_fn: Optional[Callable[[State], State]] = None) -> LoopCarry:
-  keys = jnp.stack([suite.scenario_key(ep.spec.index, ep.repeat) for ep in batch])
-  agent_keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
-  i32 = lambda values: jnp.asarray(values, jnp.int32)  # noqa: E731
-  f32 = lambda values: jnp.asarray(values, jnp.float32)  # noqa: E731
-  carry = loop.reset(keys, i32([ep.spec.town for ep in batch]), i32([ep.spec.route for ep in batch]),
-                     f32([ep.spec.length_m for ep in batch]), f32([ep.mask_ratio for ep in batch]),
-                     i32([ep.spec.conditions for ep in batch]), agent_keys)
+  """The carry of `batch` in slots 0..len(batch)-1 (initial_state_fn: State -> State, applied to each)."""
+  rows = inputs(suite, batch)
+  carry = loop.reset(rows)
   if initial_state_fn is not None:  # test and scenario hook: edit each route's first state
-    carry = carry.replace(env_state=jax.jit(jax.vmap(initial_state_fn))(carry.env_state))
+    carry = loop.refill(carry, rows, np.ones(len(batch), bool), initial_state_fn=initial_state_fn)
   return carry
 
 
@@ -244,11 +311,26 @@ def summarise(results: Sequence[dict], mask_ratios: Sequence[float], repeats: in
   return out
 
 
+DEFAULT_SLOTS = 48
+
+
+def resolve_slots(slots: Optional[int], num_episodes: int, num_recorded: int = 0) -> int:
+  """B for `slots`: None means one slot per episode; an int is capped at the episode count."""
+  if slots is None:
+    return num_episodes
+  if int(slots) < 1:
+    raise ValueError(f"slots must be >= 1 (or None for one slot per episode), got {slots}")
+  if num_recorded > int(slots):
+    raise ValueError(f"{num_recorded} recorded episodes need at least as many slots, got slots={slots}")
+  return min(int(slots), num_episodes)
+
+
 def evaluate(agent, suite: Suite, mask_ratio: float | Sequence[float] = 0.0, repeats: int = 1,
-             world: WorldConfig | str = "cpu", *, params: Any = None, chunk_s: float = 10.0,
-             max_time_s: Optional[float] = None, record: Sequence[int] = (), record_every: int = 5,
-             initial_state_fn: Optional[Callable[[State], State]] = None, verbose: bool = False) -> dict:
-  """Drives `agent` on every route of `suite` (x repeats x mask ratios) in one batch until all have ended.
+             world: WorldConfig | str = "cpu", *, params: Any = None, slots: Optional[int] = DEFAULT_SLOTS,
+             chunk_s: float = 5.0, max_time_s: Optional[float] = None, record: Sequence[int] = (),
+             record_every: int = 5, initial_state_fn: Optional[Callable[[State], State]] = None,
+             verbose: bool = False) -> dict:
+  """Drives `agent` on every episode of `suite` (routes x repeats x mask ratios) in a pool of slots.
 
   Args:
     agent: an `agents` agent; its params are `params` or else `agent.params`.
@@ -256,63 +338,114 @@ def evaluate(agent, suite: Suite, mask_ratio: float | Sequence[float] = 0.0, rep
     mask_ratio: one ratio or a sequence of ratios in [0, 1) (sensor damage).
     repeats: evaluations per ratio (different traffic, same routes).
     world: a WorldConfig or a world preset name.
-    chunk_s: simulated seconds per compiled call.
-    max_time_s: stop after this much simulated time (default: the longest
-      route's timeout + one chunk); routes still running then report
-      status 'running'.
-    record: batch indices (module docstring layout) whose frames are kept.
-    record_every: keep every n-th decision of the recorded routes.
-    initial_state_fn: optional State -> State applied to each route's first
-      state (for scripted scenarios).
+    slots: B, the compiled batch (capped at the episode count); ended
+      episodes are replaced by pending ones between chunks. None: one slot
+      per episode and no refills (the whole batch runs until its last
+      episode ends).
+    chunk_s: simulated seconds per compiled call (rounded to whole decisions,
+      a multiple of record_every when recording).
+    max_time_s: each episode stops after this much simulated time (default:
+      its own timeout + one chunk, which it never reaches); episodes cut
+      there report status 'running'.
+    record: episode indices (module docstring order) whose frames are kept.
+    record_every: keep every n-th decision of the recorded episodes.
+    initial_state_fn: optional State -> State applied to each episode's
+      first state (for scripted scenarios); hashable, it is a jit static.
     verbose: print progress per chunk.
 
   Returns:
-    dict(suite, world, agent, mask_ratios, repeats, routes [list of per-route
-    dicts], summary {str(ratio): aggregate}, timing {...}, recordings (None
-    or {"batch_index": [...], "world", "expert_waypoints", "outputs"} with a
-    leading time axis, numpy)).
+    dict(suite, world, agent, mask_ratios, repeats, routes [per-episode
+    dicts, episode order], summary {str(ratio): aggregate}, timing {...},
+    recordings (None or {"batch_index": record, "world", "expert_waypoints",
+    "outputs"}, leaves [T, R, ...] numpy with R in the order of `record`;
+    an episode that ended before the longest recorded one repeats its
+    last kept frame)).
   """
   world = as_world(world)
   ratios = [float(mask_ratio)] if np.ndim(mask_ratio) == 0 else [float(r) for r in mask_ratio]
   params = agent.params if params is None else params
   batch = episodes(suite, world, ratios, repeats)
+  num = len(batch)
   decision_s = agent.decision_frames * world.dt
   chunk = max(record_every, int(round(chunk_s / decision_s)) // record_every * record_every)
+  chunk_sim_s = chunk * decision_s
   record = tuple(int(i) for i in record)
-  if any(not 0 <= i < len(batch) for i in record):
-    raise ValueError(f"record indices {record} out of range for a batch of {len(batch)}")
-  loop = get_loop(agent, world, chunk, record, record_every if record else 1)
-  carry = initial_carry(loop, suite, batch, initial_state_fn)
-  lengths = np.array([ep.spec.length_m for ep in batch])
-  timeout = world.infractions.timeout_s_per_m * lengths.max() + world.infractions.timeout_base_s
-  max_time_s = timeout + chunk * decision_s if max_time_s is None else float(max_time_s)
+  if any(not 0 <= i < num for i in record) or len(set(record)) != len(record):
+    raise ValueError(f"record indices {record} must be distinct episode indices in [0, {num})")
+  pool = slots is not None
+  width = resolve_slots(slots, num, len(record))
+  # Slot assignment: without refills episode e sits in slot e; with them the recorded episodes take slots 0..R-1.
+  queue = list(range(num)) if not pool else list(record) + [e for e in range(num) if e not in set(record)]
+  record_slots = record if not pool else tuple(range(len(record)))
+  loop = get_loop(agent, world, chunk, record_slots, record_every if record else 1)
+  rows = inputs(suite, batch)
+  timeouts = np.array([world.infractions.timeout_s_per_m * ep.spec.length_m + world.infractions.timeout_base_s
+                       for ep in batch])
+  limit = timeouts + chunk_sim_s if max_time_s is None else np.full(num, float(max_time_s))
 
+  occupant = np.array(queue[:width])  # [B] episode in each slot, -1 = empty
+  queue = queue[width:]
+  slot_rows = rows.take(occupant)
+  carry = loop.reset(slot_rows)
+  if initial_state_fn is not None:
+    carry = loop.refill(carry, slot_rows, np.ones(width, bool), initial_state_fn=initial_state_fn)
   compiled, compile_s = loop.compiled(params, carry)
-  start, sim_s, recordings = time.perf_counter(), 0.0, []
-  while sim_s < max_time_s - 1e-9:
+  elapsed = np.zeros(width)  # simulated s of each slot's episode
+  results: list[Optional[dict]] = [None] * num
+  frames: dict[int, list] = {e: [] for e in record}
+  chunk_wall, refills, sim_s = [], 0, 0.0
+  start = time.perf_counter()
+  while (occupant >= 0).any():
+    tick = time.perf_counter()
     carry, recs = compiled(params, carry)
-    sim_s += chunk * decision_s
-    if recs is not None:
-      recordings.append(jax.tree.map(np.asarray, recs))
     done = np.asarray(carry.env_state.done) > 0
+    chunk_wall.append(time.perf_counter() - tick)
+    sim_s += chunk_sim_s
+    elapsed += chunk_sim_s
+    if recs is not None:
+      recs = jax.tree.map(np.asarray, recs)
+      for j, slot in enumerate(record_slots):
+        if occupant[slot] in frames:
+          frames[int(occupant[slot])].append(jax.tree.map(lambda x: x[:, j], recs))
+    live = occupant >= 0
+    ended = live & (done | (elapsed >= limit[np.maximum(occupant, 0)] - 1e-9))
+    if ended.any():
+      where = np.flatnonzero(ended)
+      harvested = jax.tree.map(lambda x: np.asarray(x)[where], carry.env_state.pipeline_state)
+      for row, slot in zip(route_results(suite, [batch[occupant[s]] for s in where], harvested), where):
+        results[occupant[slot]] = row
+      fill = np.zeros(width, bool)
+      for slot in where:
+        if queue:
+          occupant[slot], fill[slot], elapsed[slot] = queue.pop(0), True, 0.0
+        else:
+          occupant[slot] = -1
+      if fill.any():
+        slot_rows = rows.take(np.maximum(occupant, 0))
+        carry = loop.refill(carry, slot_rows, fill, initial_state_fn=initial_state_fn)
+        refills += int(fill.sum())
     if verbose:
-      rc = np.asarray(carry.env_state.pipeline_state.progress.completion)
-      print(f"  sim {sim_s:6.0f} s  ended {int(done.sum())}/{len(done)}  mean RC {rc.mean():5.1f}%  "
-            f"({time.perf_counter() - start:.0f} s)", flush=True)
-    if done.all():
-      break
+      finished = [r for r in results if r is not None]
+      rc = np.mean([r["rc"] for r in finished]) if finished else float("nan")
+      print(f"  sim {sim_s:6.0f} s  ended {len(finished)}/{num}  live slots {int((occupant >= 0).sum())}/{width}  "
+            f"pending {len(queue)}  mean RC of ended {rc:5.1f}%  ({time.perf_counter() - start:.0f} s)", flush=True)
   wall_s = time.perf_counter() - start
-  results = route_results(suite, batch, carry.env_state.pipeline_state)
   route_sim_s = float(sum(r["end_time_s"] for r in results))
-  timing = {"compile_s": compile_s, "wall_s": wall_s, "sim_s": sim_s, "batch": len(batch),
-            "decisions": int(round(sim_s / decision_s)), "env_sim_s_per_wall_s": len(batch) * sim_s / max(wall_s, 1e-9),
-            "route_sim_s_per_wall_s": route_sim_s / max(wall_s, 1e-9)}
+  slot_sim_s = width * sim_s
+  timing = {"compile_s": compile_s, "wall_s": wall_s, "sim_s": sim_s, "batch": width, "slots": width,
+            "episodes": num, "refill": pool, "refills": refills, "chunks": len(chunk_wall), "chunk_s": chunk_sim_s,
+            "decisions": int(round(sim_s / decision_s)), "env_sim_s_per_wall_s": slot_sim_s / max(wall_s, 1e-9),
+            "route_sim_s_per_wall_s": route_sim_s / max(wall_s, 1e-9),
+            "dead_fraction": 1.0 - route_sim_s / max(slot_sim_s, 1e-9), "chunk_wall_s": chunk_wall}
   out = {"suite": suite.describe(world), "world": world.name, "agent": agent_description(agent),
          "mask_ratios": ratios, "repeats": repeats, "routes": results, "summary": summarise(results, ratios, repeats),
          "timing": timing, "recordings": None}
-  if recordings:
-    out["recordings"] = {"batch_index": list(record),
-                         **jax.tree.map(lambda *xs: np.concatenate(xs, 0), *recordings)}
+  if record and any(frames.values()):
+    per_episode = [jax.tree.map(lambda *xs: np.concatenate(xs, 0), *frames[e]) for e in record]
+    length = max(jax.tree.leaves(p)[0].shape[0] for p in per_episode)
+    padded = [jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], length - x.shape[0], 0)], 0), p)
+              for p in per_episode]
+    out["recordings"] = {"batch_index": list(record), **jax.tree.map(lambda *xs: np.stack(xs, 1), *padded)}
   return out
 
 
@@ -325,18 +458,20 @@ def agent_description(agent) -> dict:
 
 
 def time_split(agent, suite: Suite, mask_ratio: float | Sequence[float] = 0.0, repeats: int = 1,
-               world: WorldConfig | str = "cpu", *, params: Any = None, decisions: int = 20, trials: int = 3) -> dict:
+               world: WorldConfig | str = "cpu", *, params: Any = None, decisions: int = 20, trials: int = 3,
+               slots: Optional[int] = None) -> dict:
   """Where a decision's time goes: sensors, model (damage + network), controller + sim, and the fused loop.
 
   Each part is jitted on its own over the full batch and timed over
   `decisions` calls (median of `trials`); the fused loop runs `decisions`
-  decisions in one call. Returns ms per decision for the batch and the
-  fused sim-s per wall-s.
+  decisions in one call, on the first `slots` episodes (None: all). Returns
+  ms per decision for the batch and the fused sim-s per wall-s.
   """
   world = as_world(world)
   ratios = [float(mask_ratio)] if np.ndim(mask_ratio) == 0 else [float(r) for r in mask_ratio]
   params = agent.params if params is None else params
   batch = episodes(suite, world, ratios, repeats)
+  batch = batch[:resolve_slots(slots, len(batch))]
   loop = get_loop(agent, world, decisions)
   carry = initial_carry(loop, suite, batch)
 

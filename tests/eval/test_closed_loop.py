@@ -1,9 +1,11 @@
-"""Closed loop on the tiny world: a perfect route, exact collision penalties, and the route-ending infractions."""
+"""Closed loop on the tiny world: a perfect route, exact collision penalties, the route-ending infractions, and the
+slot pool (per-episode results and recordings independent of the slot count and order, one compile with refills)."""
 
 import logging
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from mfjax.eval import ExpertAgent, ScriptedAgent, ScriptedPlan, Suite, evaluate
@@ -14,6 +16,7 @@ from mfjax.sim import get_world_config
 WORLD = get_world_config("tiny")
 ONE_SHORT = Suite("test_short", 1, routes_per_town=1, route_length_cap_m=30.0)
 ONE_LONG = Suite("test_long", 1, routes_per_town=1, route_length_cap_m=300.0)  # timeout 245 s > blocked 180 s
+POOL = Suite("test_pool", 1, routes_per_town=2, route_length_cap_m=30.0)  # x 3 repeats = 6 episodes
 
 
 def _empty_roads_with_parked_car(state):
@@ -29,12 +32,44 @@ def _empty_roads_with_parked_car(state):
   return state.replace(pipeline_state=world.replace(vehicles=v, pedestrians=peds))
 
 
-def test_expert_drives_a_short_route_perfectly(caplog):
-  with jax.log_compiles(), caplog.at_level(logging.WARNING):
-    result = evaluate(ExpertAgent(), ONE_SHORT, 0.0, 1, WORLD)
-    again = evaluate(ExpertAgent(), ONE_SHORT, 0.0, 1, WORLD)
-  compiled = [r.getMessage().split(" with ")[0] for r in caplog.records if r.getMessage().startswith("Compiling jit(")]
-  assert compiled.count("Compiling jit(_run)") == 1, compiled  # one compile for both evaluations
+class _Records(logging.Handler):
+  def __init__(self):
+    super().__init__(logging.WARNING)
+    self.messages = []
+
+  def emit(self, record):
+    self.messages.append(record.getMessage())
+
+
+@pytest.fixture(scope="module")
+def one_slot():
+  """ONE_SHORT twice and POOL (6 episodes) twice, all in one slot (B = 1); and the jit names compiled meanwhile."""
+  handler, logger = _Records(), logging.getLogger("jax")
+  level = logger.level
+  logger.addHandler(handler)
+  logger.setLevel(logging.WARNING)
+  try:
+    with jax.log_compiles():
+      runs = [evaluate(ExpertAgent(), suite, [0.0], repeats, WORLD, slots=1)
+              for suite, repeats in ((ONE_SHORT, 1), (ONE_SHORT, 1), (POOL, 3), (POOL, 3))]
+  finally:
+    logger.removeHandler(handler)
+    logger.setLevel(level)
+  return runs, [m.split(" with ")[0] for m in handler.messages if m.startswith("Compiling jit(")]
+
+
+def test_one_compile_for_every_run_and_refill(one_slot):
+  runs, compiled = one_slot
+  # Two suites, 2 + 6 episodes through one slot, 5 refills per POOL run: `run` and `refill` compile once each.
+  assert compiled.count("Compiling jit(_run)") == 1, compiled
+  assert compiled.count("Compiling jit(_refill)") == 1, compiled
+  assert runs[2]["timing"]["refills"] == 5 and runs[2]["timing"]["slots"] == 1
+  assert all(r["timing"]["compile_s"] == 0.0 for r in runs[1:])
+
+
+def test_expert_drives_a_short_route_perfectly(one_slot):
+  (result, again, _, _), _ = one_slot
+  assert again["routes"] == result["routes"]  # deterministic
   assert again["timing"]["compile_s"] == 0.0 and again["routes"] == result["routes"]  # and deterministic
   route = result["routes"][0]
   assert route["status"] == "completed"
@@ -80,3 +115,27 @@ def test_braking_forever_ends_the_route_as_blocked():
   assert route["status"] == "blocked" and route["infractions"]["vehicle_blocked"] == 1
   assert route["end_time_s"] == pytest.approx(WORLD.infractions.blocked_s, abs=0.1)
   assert route["rc"] == 0.0 and route["penalty"] == 1.0 and route["ds"] == 0.0
+
+
+def test_slot_pool_results_do_not_depend_on_the_slot_count_or_order(one_slot):
+  (_, _, one, again), _ = one_slot
+  record = (4, 1)
+  every = evaluate(ExpertAgent(), POOL, [0.0], 3, WORLD, slots=None, record=record)  # B = 6, no refills
+  two = evaluate(ExpertAgent(), POOL, [0.0], 3, WORLD, slots=2, record=record)  # B = 2, queue 4, 1, 0, 2, 3, 5
+  end_times = [r["end_time_s"] for r in every["routes"]]
+  assert len(set(end_times)) > 1 and all(r["status"] == "completed" for r in every["routes"])  # the pool has work
+  assert [r["repeat"] for r in every["routes"]] == [0, 0, 1, 1, 2, 2]  # episode order
+  assert every["routes"] == two["routes"] == one["routes"] == again["routes"]
+  assert every["timing"]["refills"] == 0 and two["timing"]["refills"] == 4 and two["timing"]["slots"] == 2
+  # The dead share of the network's work: B * run time - the episodes' own time, over B * run time.
+  for result in (every, two, one):
+    t = result["timing"]
+    assert t["dead_fraction"] == pytest.approx(1.0 - sum(end_times) / (t["slots"] * t["sim_s"]))
+  # Recordings follow the episode, not the slot: the same frames up to each episode's end.
+  for k, episode in enumerate(record):
+    a, b = (jax.tree.map(lambda x: x[:, k], r["recordings"]["world"]) for r in (every, two))
+    frames = int(np.argmax(np.asarray(a.infractions.status) != 0)) + 1
+    assert frames > 1 and a.time.shape[0] >= frames and b.time.shape[0] >= frames
+    jax.tree.map(lambda x, y: np.testing.assert_array_equal(x[:frames], y[:frames]), a, b)
+    assert float(a.time[frames - 2]) < every["routes"][episode]["end_time_s"] <= float(a.time[frames - 1])
+  assert every["recordings"]["batch_index"] == two["recordings"]["batch_index"] == list(record)
