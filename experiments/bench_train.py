@@ -1,7 +1,7 @@
 """Benchmark (not a test): in-loop training throughput of a preset on this machine.
 
-    python -m experiments.bench_train                  # cpu preset, both stages
-    python -m experiments.bench_train --stages imitation --repeats 5
+    python -m experiments.bench_train                  # cpu_2026a and cpu side by side, both stages
+    python -m experiments.bench_train --configs cpu --stages imitation --repeats 5
 
 For each stage it compiles, once, the same jitted shard_map iteration that
 `experiments.pretrain` / `experiments.train` run (rollout of
@@ -15,6 +15,11 @@ rollout alone and the update alone on the same devices. It prints medians of
     machine's fp32 matmul peak measured in the same run;
   * rollout frames/s inside the loop (sensors, expert labels, world steps),
     and the share of the iteration the rollout takes.
+
+With several presets it ends with their train samples/s side by side and
+each one's ratio to the first preset's, stage by stage (all from the same
+run, so the ratios hold while the machine's load stays steady; the
+absolute numbers move with whatever else runs).
 """
 
 from __future__ import annotations
@@ -84,26 +89,38 @@ def bench_stage(config, stage: str, repeats: int, peak: float, devices=None) -> 
 
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--config", default="cpu")
+  parser.add_argument("--configs", default="cpu_2026a,cpu", help="comma-separated presets; ratios are to the first")
   parser.add_argument("--stages", default="pretrain,imitation")
   parser.add_argument("--repeats", type=int, default=5)
   parser.add_argument("--devices", type=int)
-  parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE")
+  parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="overrides for every preset")
   args = parser.parse_args(argv)
-  config = get_config(args.config, overrides=args.set)
+  configs = [get_config(name, overrides=args.set) for name in args.configs.split(",")]
+  stages = args.stages.split(",")
   peak_before = benchmarking.matmul_peak_flops()
-  rows = [bench_stage(config, stage, args.repeats, peak_before, args.devices) for stage in args.stages.split(",")]
+  rows = [bench_stage(config, stage, args.repeats, peak_before, args.devices) for config in configs for stage in stages]
   peak_after = benchmarking.matmul_peak_flops()
   print(f"fp32 matmul peak: {peak_before / 1e9:.1f} GFLOP/s before, {peak_after / 1e9:.1f} after "
         "(fractions use the first)")
-  print("| stage | iteration ms | train samples/s | update ms | update GFLOP | GFLOP/s | of peak | loop of peak "
-        "| rollout frames/s | rollout share |")
-  print("|---|---|---|---|---|---|---|---|---|---|")
+  print("| preset | stage | batch | iteration ms | train samples/s | update ms | update GFLOP | GFLOP/s | of peak "
+        "| loop of peak | rollout frames/s | rollout share |")
+  print("|---|---|---|---|---|---|---|---|---|---|---|---|")
   for r in rows:
     share = r["rollout_ms"] * r["devices"] / r["iteration_ms"] if r["devices"] == 1 else float("nan")
-    print(f"| {r['stage']} | {r['iteration_ms']:.0f} | {r['train_samples_per_s']:.2f} | {r['update_ms']:.0f} | "
-          f"{r['update_gflop']:.1f} | {r['update_gflops_per_s']:.1f} | {100 * r['update_peak_fraction']:.1f} % | "
-          f"{100 * r['loop_peak_fraction']:.1f} % | {r['rollout_frames_per_s']:.0f} | {100 * share:.0f} % |")
+    print(f"| {r['preset']} | {r['stage']} | {r['batch']} | {r['iteration_ms']:.0f} | {r['train_samples_per_s']:.2f} | "
+          f"{r['update_ms']:.0f} | {r['update_gflop']:.1f} | {r['update_gflops_per_s']:.1f} | "
+          f"{100 * r['update_peak_fraction']:.1f} % | {100 * r['loop_peak_fraction']:.1f} % | "
+          f"{r['rollout_frames_per_s']:.0f} | {100 * share:.0f} % |")
+  if len(configs) > 1:
+    base = {r["stage"]: r["train_samples_per_s"] for r in rows if r["preset"] == configs[0].name}
+    print(f"\ntrain samples/s side by side (median of {args.repeats} iterations each; ratio to {configs[0].name}):")
+    print("| stage | " + " | ".join(c.name for c in configs) + " | " +
+          " | ".join(f"{c.name} / {configs[0].name}" for c in configs[1:]) + " |")
+    print("|---" * (2 * len(configs)) + "|")
+    for stage in stages:
+      rate = {r["preset"]: r["train_samples_per_s"] for r in rows if r["stage"] == stage}
+      print(f"| {stage} | " + " | ".join(f"{rate[c.name]:.2f}" for c in configs) + " | " +
+            " | ".join(f"{rate[c.name] / base[stage]:.1f}x" for c in configs[1:]) + " |")
   print(json.dumps({"peak_gflops": [peak_before / 1e9, peak_after / 1e9], "rows": rows}))
 
 

@@ -35,6 +35,27 @@ def test_paper_preset_has_the_papers_numbers():
   assert abs(c.model.max_depth * c.model.mbt_depth_fractions[1][1] - 30.4) < 0.2
 
 
+def test_cpu_2026a_is_the_preset_of_the_shipped_model():
+  import json
+  import os
+
+  from mfjax.configs import config_from_dict
+  from mfjax.train.export import EMBEDDED_MODEL
+
+  path = os.path.join(EMBEDDED_MODEL, "config.json")
+  if not os.path.exists(path):
+    pytest.skip("no embedded model in this checkout")
+  shipped, preset = config_from_dict(json.load(open(path))), get_config("cpu_2026a")
+  # The 4-stage TransFuser fields got cpu-sized values after the export; MaskFuser does not read them.
+  transfuser_only = {"deep_stage_widths", "deep_stage_depths", "gpt_image_anchors", "gpt_bev_anchors",
+                     "deep_mbt_depth_bins", "join_widths"}
+  model = {f.name for f in dataclasses.fields(shipped.model)} - transfuser_only
+  assert {k: getattr(shipped.model, k) for k in model} == {k: getattr(preset.model, k) for k in model}
+  for section in ("camera", "lidar", "loss", "optimizer", "train", "rollout"):
+    assert getattr(shipped, section) == getattr(preset, section), section
+  assert get_config("cpu") != dataclasses.replace(preset, name="cpu")
+
+
 def test_config_is_a_valid_jit_static_argument():
   calls = []
 
@@ -95,7 +116,7 @@ def test_unknown_names_are_rejected():
     get_config("tiny", "swin")
 
 
-@pytest.mark.parametrize("name", ["paper", "cpu", "tiny"])
+@pytest.mark.parametrize("name", ["paper", "cpu", "cpu_2026a", "tiny"])
 @pytest.mark.parametrize("variant", ["maskfuser", "transfuser", "image_only"])
 def test_config_round_trips_through_json(name, variant):
   import dataclasses

@@ -1,4 +1,4 @@
-"""Named presets: `paper` (the paper's shapes), `cpu` (a 2-core CPU) and `tiny` (tests).
+"""Named presets: `paper` (the paper's shapes), `cpu` (a 2-core CPU), `cpu_2026a` (the earlier cpu) and `tiny` (tests).
 
 Presets are data. `get_config(name)` returns a validated `Config`; `variant`
 applies one of the paper's ablation settings (`VARIANTS`) on top, and
@@ -26,10 +26,59 @@ from mfjax.configs.overrides import apply_overrides
 # (25, 176) and (13, 176) polar queries, 5x22 + 8x8 = 174 tokens of 512.
 PAPER = Config(name="paper")
 
-# Small enough to pretrain and imitate on a 2-core CPU in about an hour:
-# 64x256 image, 128x128 BEV at 4 px/m (still 32 m), 16 + 16 = 32 tokens of 128.
+# The model to train on a 2-core CPU: the same sensors as cpu_2026a (64x256 image,
+# 128x128 BEV at 4 px/m), every part of MaskFuser, but sized by the profile of one
+# update on XLA CPU (BUILD_NOTES "Training speed"): narrower trunks and transformers,
+# one column layer per MBT, depth/semantics predicted at 1/4 of the image, and batch 64.
 CPU = Config(
     name="cpu",
+    camera=CameraConfig(height=64, width=256, camera_width_px=256 * 320 / 704),
+    lidar=LidarConfig(bev_size=128, pixels_per_meter=4.0, max_points=4096, pillar_features=16),
+    model=ModelConfig(
+        stem_width=16,
+        stage_widths=(16, 32),
+        stage_depths=(1, 1),
+        group_width=8,
+        grouped_conv="dense",
+        norm_groups=4,
+        feature_dim=64,
+        mbt_dim=32,
+        mbt_heads=2,
+        mbt_column_layers=1,
+        mbt_depth_bins=(10, 5),
+        mbt_polar_columns=(64, 32),
+        mbt_fusion_grid=(16, 0),
+        plain_image_anchors=(2, 8),
+        plain_bev_anchors=(4, 4),
+        deep_stage_widths=(64, 128),
+        deep_stage_depths=(1, 1),
+        gpt_layers=2,
+        gpt_image_anchors=(2, 8),
+        gpt_bev_anchors=(4, 4),
+        deep_mbt_depth_bins=(8, 4),
+        join_widths=(64, 32, 32),
+        token_dim=64,
+        vit_layers=2,
+        vit_heads=2,
+        decoder_dim=64,
+        decoder_layers=1,
+        decoder_heads=2,
+        waypoint_hidden=128,
+        waypoint_token_dim=16,
+        head_channels=16,
+        perception_stride=4,
+        bev_label_size=32,
+    ),
+    train=TrainConfig(batch_size=64, steps=2000, log_every=20, checkpoint_every=250),
+    rollout=RolloutConfig(world="cpu", num_envs=16, frames_per_iteration=2, replay_capacity=2048, warmup_frames=512),
+)
+
+# The cpu preset until the fast one below (the shipped mfjax/assets/cpu_imitation model
+# was trained with it, and its config.json holds these values): 64x256 image, 128x128 BEV
+# at 4 px/m (still 32 m), 16 + 16 = 32 tokens of 128, batch 16. Kept for comparisons
+# (experiments.bench_train runs it beside `cpu`).
+CPU_2026A = Config(
+    name="cpu_2026a",
     camera=CameraConfig(height=64, width=256, camera_width_px=256 * 320 / 704),
     lidar=LidarConfig(bev_size=128, pixels_per_meter=4.0, max_points=4096, pillar_features=16),
     model=ModelConfig(
@@ -115,7 +164,7 @@ TINY = Config(
     rollout=RolloutConfig(world="tiny", num_envs=2, frames_per_iteration=1, replay_capacity=8, warmup_frames=4),
 )
 
-PRESETS: dict[str, Config] = {"paper": PAPER, "cpu": CPU, "tiny": TINY}
+PRESETS: dict[str, Config] = {"paper": PAPER, "cpu": CPU, "cpu_2026a": CPU_2026A, "tiny": TINY}
 
 # Every row of the paper's Tables I-III as data: overrides on a preset. Table III
 # (ablation) rows are named <early fusion>_<late fusion>; the TransFuser-family
@@ -170,7 +219,7 @@ def get_config(name: str = "paper", variant: str = "maskfuser", overrides: Seque
   """Returns the validated preset `name` with an ablation `variant` and `overrides`.
 
   Args:
-    name: one of `PRESETS` ('paper', 'cpu', 'tiny').
+    name: one of `PRESETS` ('paper', 'cpu', 'cpu_2026a', 'tiny').
     variant: one of `VARIANTS` ('maskfuser', 'transfuser', 'image_only', ...).
     overrides: dotted assignments such as `"model.vit_layers=2"`.
 

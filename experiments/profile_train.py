@@ -1,0 +1,169 @@
+"""Benchmark (not a test): where one training update's time goes, part by part, and how many kernels it runs.
+
+    python -m experiments.profile_train                                  # cpu preset, both stages, batch 16
+    python -m experiments.profile_train --configs cpu_2026a,cpu --batch 16,64
+
+For each (preset, batch, stage) it compiles, on one device, the update that
+the training loop runs (`mfjax.train.make_update_fn` under `parallel_update`,
+as `experiments.bench_train` times it: forward, every loss, backward, AdamW), counts the kernels of the compiled HLO (instructions
+outside fusion bodies that do work: fusions, convolutions, dots, copies,
+custom calls; not parameters, constants, tuples or bitcasts) and runs it
+`--repeats` times under `jax.profiler.trace`. Each kernel's time is charged
+to the part of the network its HLO metadata names (the Flax module path in
+`op_name`, else the source file: losses, optimizer, the step's finite
+check). It prints median update ms, samples/s, and per part the share of
+the traced kernel time and its kernel count; the total number of kernels is
+what costs on XLA CPU for small models (a per-kernel overhead), FLOPs what
+costs for big ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import gzip
+import json
+import os
+import re
+import tempfile
+
+import jax
+
+from mfjax import benchmarking
+from mfjax.configs import get_config
+from mfjax.models import build_model
+from mfjax.synthetic import random_batch
+from mfjax.train import create_train_state, data_mesh, make_optimizer, make_update_fn, parallel_update, replicate
+
+# First module below the network in an op_name -> part of the network.
+MODULE_PARTS = {
+    "lidar_encoder": "trunks", "image_stem": "trunks", "lidar_stem": "trunks", "image_stage1": "trunks",
+    "image_stage2": "trunks", "lidar_stage1": "trunks", "lidar_stage2": "trunks",
+    "mbt1": "MBT", "mbt2": "MBT", "plain1": "MBT", "plain2": "MBT",
+    "image_project": "tokens", "lidar_project": "tokens", "image_patch_embed": "tokens", "bev_patch_embed": "tokens",
+    "token_embedding": "tokens",
+    "encoder": "ViT", "image_encoder": "ViT", "bev_encoder": "ViT",
+    "decoder": "MAE decoder", "reconstruct_image": "MAE decoder", "reconstruct_lidar": "MAE decoder",
+    "decoder_to_heads": "MAE decoder",
+    "waypoint_head": "waypoint head",
+    "depth_head": "image heads", "semantic_head": "image heads",
+    "bev_decoder": "BEV heads", "bev_head": "BEV heads", "detection_head": "BEV heads",
+}
+SOURCE_PARTS = (("mfjax/losses", "losses"), ("mfjax/models/detection", "losses"), ("optax", "optimizer"),
+                ("mfjax/train/step", "step"), ("mfjax/layers/masking", "masking"))
+NOT_KERNELS = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "after-all", "partition-id",
+               "replica-id"}
+_INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*[^=]*?\s([a-z][\w\-]*)\(")
+
+
+def part_of(metadata: str) -> str:
+  """The network part an HLO instruction's metadata string belongs to."""
+  name = re.search(r'op_name="([^"]*)"', metadata)
+  path = name.group(1) if name else ""
+  for piece in path.split("/"):
+    piece = re.sub(r"^.*\(|\)+$", "", piece)  # jvp(MaskFuser) -> MaskFuser, ...
+    if piece in MODULE_PARTS:
+      return MODULE_PARTS[piece]
+  source = re.search(r'source_file="([^"]*)"', metadata)
+  source = source.group(1) if source else ""
+  for key, part in SOURCE_PARTS:
+    if key in source:
+      return part
+  return "other"
+
+
+def hlo_kernels(text: str) -> dict[str, str]:
+  """{instruction name: part} of every kernel of a compiled HLO module's text (fusion bodies excluded)."""
+  bodies = set(re.findall(r"(?:calls|to_apply)=%?([\w.\-]+)", text))
+  kernels, computation = {}, None
+  for line in text.splitlines():
+    header = re.match(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$", line)
+    if header and not line.startswith(" "):
+      computation = header.group(1)
+      continue
+    if computation is None or computation in bodies:
+      continue
+    match = _INSTRUCTION.match(line)
+    if match and match.group(2) not in NOT_KERNELS:
+      kernels[match.group(1)] = part_of(line)
+  return kernels
+
+
+def traced_kernel_us(trace_dir: str, kernels: dict[str, str]) -> dict[str, float]:
+  """Microseconds per kernel name summed over the perfetto trace in `trace_dir` (names not in `kernels` dropped)."""
+  files = glob.glob(os.path.join(trace_dir, "**", "*.json.gz"), recursive=True)
+  if not files:
+    return {}
+  with gzip.open(files[0], "rt") as f:
+    events = json.load(f)
+  events = events.get("traceEvents", events) if isinstance(events, dict) else events
+  total: dict[str, float] = collections.defaultdict(float)
+  for event in events:
+    name = event.get("name", "")
+    if "dur" in event and name in kernels:
+      total[name] += float(event["dur"])
+  return total
+
+
+def profile(config_name: str, batch: int, stage: str, repeats: int, overrides, keep_trace: str = "") -> dict:
+  config = get_config(config_name, overrides=(*overrides, f"train.batch_size={batch}"))
+  model = build_model(config)
+  optimizer = make_optimizer(config.optimizer, config.train.steps)
+  inputs, labels = random_batch(jax.random.key(0), config, batch)
+  mesh = data_mesh(1)
+  state = replicate(jax.jit(lambda x: create_train_state(model, optimizer, x, 0))(inputs), mesh)
+  step = parallel_update(make_update_fn(model, optimizer, stage, axis_name="data"), mesh)  # as bench_train times it
+  compiled, flops = benchmarking.compile_with_flops(step, state, inputs, labels)
+  kernels = hlo_kernels(compiled.as_text())
+  seconds = benchmarking.median(benchmarking.time_calls(compiled, state, inputs, labels, repeats=repeats))
+  with tempfile.TemporaryDirectory() as scratch:
+    trace_dir = os.path.join(keep_trace, f"{config_name}_b{batch}_{stage}") if keep_trace else scratch
+    if keep_trace:
+      os.makedirs(trace_dir, exist_ok=True)
+      with open(os.path.join(trace_dir, "update.hlo"), "w") as f:
+        f.write(compiled.as_text())
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+      for _ in range(repeats):
+        benchmarking.block(compiled(state, inputs, labels))
+    per_kernel = traced_kernel_us(trace_dir, kernels)
+  parts: dict[str, list[float]] = collections.defaultdict(lambda: [0.0, 0])
+  for name, part in kernels.items():
+    parts[part][1] += 1
+    parts[part][0] += per_kernel.get(name, 0.0) / repeats
+  return {"preset": config_name, "batch": batch, "stage": stage, "update_ms": 1e3 * seconds,
+          "samples_per_s": batch / seconds, "gflop": flops / 1e9, "gflops_per_s": flops / seconds / 1e9,
+          "kernels": len(kernels), "traced_ms": sum(p[0] for p in parts.values()) / 1e3,
+          "parts": {k: {"ms": v[0] / 1e3, "kernels": v[1]} for k, v in sorted(parts.items(), key=lambda kv: -kv[1][0])}}
+
+
+def main(argv=None) -> None:
+  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("--configs", default="cpu", help="comma-separated presets")
+  parser.add_argument("--batch", default="16", help="comma-separated batch sizes")
+  parser.add_argument("--stages", default="pretrain,imitation")
+  parser.add_argument("--repeats", type=int, default=3)
+  parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="overrides for every preset")
+  parser.add_argument("--keep_trace", default="", help="keep each trace and compiled HLO under this directory")
+  args = parser.parse_args(argv)
+  peak = benchmarking.matmul_peak_flops()
+  print(f"fp32 matmul peak in this run: {peak / 1e9:.1f} GFLOP/s")
+  rows = []
+  for name in args.configs.split(","):
+    for batch in (int(b) for b in args.batch.split(",")):
+      for stage in args.stages.split(","):
+        row = profile(name, batch, stage, args.repeats, args.set, args.keep_trace)
+        rows.append(row)
+        print(f"\n{row['preset']} batch {row['batch']} {row['stage']}: update {row['update_ms']:.0f} ms (median of "
+              f"{args.repeats}), {row['samples_per_s']:.1f} samples/s, {row['gflop']:.1f} GFLOP, "
+              f"{row['gflops_per_s']:.1f} GFLOP/s ({100 * row['gflops_per_s'] * 1e9 / peak:.1f} % of peak), "
+              f"{row['kernels']} kernels, traced kernel time {row['traced_ms']:.0f} ms")
+        print("| part | ms | share | kernels |\n|---|---|---|---|")
+        for part, v in row["parts"].items():
+          share = v["ms"] / row["traced_ms"] if row["traced_ms"] else float("nan")
+          print(f"| {part} | {v['ms']:.1f} | {100 * share:.0f} % | {v['kernels']} |")
+  print(json.dumps({"peak_gflops": peak / 1e9, "rows": rows}))
+
+
+if __name__ == "__main__":
+  main()
