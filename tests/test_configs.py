@@ -53,7 +53,9 @@ def test_cpu_2026a_is_the_preset_of_the_shipped_model():
   assert {k: getattr(shipped.model, k) for k in model} == {k: getattr(preset.model, k) for k in model}
   for section in ("camera", "lidar", "loss", "optimizer", "train", "rollout"):
     assert getattr(shipped, section) == getattr(preset, section), section
-  assert get_config("cpu") != dataclasses.replace(preset, name="cpu")
+  fast = get_config("cpu")
+  assert fast.model != preset.model
+  assert (fast.camera, fast.lidar) == (preset.camera, preset.lidar)  # the same sensors, so the same pictures
 
 
 def test_config_is_a_valid_jit_static_argument():

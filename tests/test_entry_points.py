@@ -37,6 +37,8 @@ HELP_MODULES = [
     "experiments.train",
     "experiments.record_dataset",
     "experiments.bench_train",
+    "experiments.profile_train",
+    "experiments.flop_estimate",
     "mfjax.sim.evaluate",
     "mfjax.sim.render",
 ]
