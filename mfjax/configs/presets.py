@@ -27,9 +27,11 @@ from mfjax.configs.overrides import apply_overrides
 PAPER = Config(name="paper")
 
 # The model to train on a 2-core CPU: the same sensors as cpu_2026a (64x256 image,
-# 128x128 BEV at 4 px/m), every part of MaskFuser, but sized by the profile of one
-# update on XLA CPU (BUILD_NOTES "Training speed"): narrower trunks and transformers,
-# one column layer per MBT, depth/semantics predicted at 1/4 of the image, and batch 64.
+# 128x128 BEV at 4 px/m) and every part of MaskFuser, sized down where cpu_2026a
+# spends its FLOPs (experiments.flop_estimate; BUILD_NOTES "Training speed"):
+# narrower trunks and transformers, one MBT column layer, fusion tokens pooled to
+# 8x8, depth/semantics predicted at 1/4 of the image, 16 + 16 = 32 tokens of 64,
+# and batch 64. `train.steps` is a placeholder for the run length an hour allows.
 CPU = Config(
     name="cpu",
     camera=CameraConfig(height=64, width=256, camera_width_px=256 * 320 / 704),
