@@ -38,6 +38,8 @@ HELP_MODULES = [
     "experiments.record_dataset",
     "experiments.bench_train",
     "experiments.attention",
+    "experiments.profile_train",
+    "experiments.flop_estimate",
     "mfjax.sim.evaluate",
     "mfjax.sim.render",
 ]
