@@ -37,6 +37,7 @@ HELP_MODULES = [
     "experiments.train",
     "experiments.record_dataset",
     "experiments.bench_train",
+    "experiments.hlo_ops",
     "experiments.attention",
     "experiments.profile_train",
     "experiments.flop_estimate",
