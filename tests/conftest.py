@@ -28,6 +28,23 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+# Programs that run many steps in one call (an update inside `lax.scan`) are compiled at -O1 instead: on the tiny
+# model, 20 Adam steps in a scan ran 2.1 s a step at -O0 and 0.18 s at -O1, for 79 s of compile against 62 s
+# (/work/probe/overfit2.py, BUILD_NOTES "Test suite speed"). One-shot programs stay at -O0, which compiles the tiny
+# update in 58 s against 86 s at -O1 and runs it in 398 against 185 ms.
+LONG_RUN_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
+
+
+@pytest.fixture(scope="session")
+def long_run_jit():
+  """long_run_jit(fn, **jit_kwargs) -> `jax.jit(fn)` compiled at -O1 (see LONG_RUN_COMPILER_OPTIONS)."""
+
+  def jit(fn, **kwargs):
+    return jax.jit(fn, compiler_options=LONG_RUN_COMPILER_OPTIONS, **kwargs)
+
+  return jit
+
+
 @pytest.fixture(scope="session")
 def subprocess_env():
   """env(xla_flags='') -> the environment for a subprocess test: this one's, the cache shared, `xla_flags` added."""
@@ -58,3 +75,43 @@ def pytest_collection_modifyitems(config, items):
   """Files with slow tests first, so that the long ones start early on the xdist workers (order otherwise kept)."""
   slow_files = {item.path for item in items if item.get_closest_marker("slow")}
   items.sort(key=lambda item: item.path not in slow_files)
+
+
+# Where a test's time goes: with MFJAX_TEST_COMPILE_REPORT=FILE, each test appends one JSON line to FILE with its
+# wall time and JAX's own measurements while it ran (tracing, lowering to StableHLO, XLA compiles and their count,
+# persistent-cache hits). `python -m experiments.test_compile_report FILE` sums them up.
+_COMPILE_REPORT = os.environ.get("MFJAX_TEST_COMPILE_REPORT")
+_EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace_s", "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
+           "/jax/core/compile/backend_compile_duration": "compile_s"}
+_totals: dict = {}
+
+if _COMPILE_REPORT:
+  import json
+  import time
+
+  def _on_duration(event, seconds, **kwargs):
+    key = _EVENTS.get(event)
+    if key:
+      _totals[key] = _totals.get(key, 0.0) + seconds
+      if key == "compile_s":
+        _totals["compiles"] = _totals.get("compiles", 0) + 1
+
+  def _on_event(event, **kwargs):
+    if event == "/jax/compilation_cache/cache_hits":
+      _totals["cache_hits"] = _totals.get("cache_hits", 0) + 1
+
+  jax.monitoring.register_event_duration_secs_listener(_on_duration)
+  jax.monitoring.register_event_listener(_on_event)
+
+  @pytest.hookimpl(wrapper=True)
+  def pytest_runtest_protocol(item, nextitem):
+    _totals.clear()
+    start = time.perf_counter()
+    try:
+      return (yield)
+    finally:
+      row = {"test": item.nodeid, "wall_s": round(time.perf_counter() - start, 2),
+             "worker": os.environ.get("PYTEST_XDIST_WORKER", "main")}
+      row.update({k: round(v, 2) if isinstance(v, float) else v for k, v in _totals.items()})
+      with open(_COMPILE_REPORT, "a") as f:
+        f.write(json.dumps(row) + "\n")

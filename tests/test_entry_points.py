@@ -40,6 +40,8 @@ HELP_MODULES = [
     "experiments.hlo_ops",
     "experiments.attention",
     "experiments.profile_train",
+    "experiments.bench_compile_flags",
+    "experiments.test_compile_report",
     "experiments.flop_estimate",
     "mfjax.sim.evaluate",
     "mfjax.sim.render",
@@ -73,3 +75,18 @@ def help_outputs():
 @pytest.mark.parametrize("module", HELP_MODULES)
 def test_help(module, help_outputs):
   assert help_outputs[module]["code"] == 0 and "usage" in help_outputs[module]["stdout"], help_outputs[module]
+
+
+def test_the_compile_report_sums_its_rows_and_refuses_a_broken_line(tmp_path):
+  from experiments.test_compile_report import format_report, read_report
+
+  path = tmp_path / "report.jsonl"
+  path.write_text('{"test": "a", "wall_s": 10.0, "compile_s": 6.0, "compiles": 2}\n'
+                  '{"test": "b", "wall_s": 30.0, "trace_s": 1.5, "compile_s": 14.0, "compiles": 3, "cache_hits": 1}\n'
+                  '{"test": "a", "wall_s": 10.0, "compile_s": 6.0, "compiles": 2}\n')  # a test listed twice counts once
+  text = format_report(read_report(str(path)), top=1)
+  assert text.splitlines()[1].endswith("  b") and len(text.splitlines()) == 2 + 1 + 5
+  assert "2 tests, 40 s" in text and "compile_s: 20 s (50 %)" in text and "compiles: 5, persistent-cache hits: 1" in text
+  path.write_text('{"test": "a", "wall_s": 1.0}\n{"test": \n')
+  with pytest.raises(ValueError, match="report.jsonl:2 is not a JSON line"):
+    read_report(str(path))

@@ -125,7 +125,7 @@ def test_a_user_module_composing_mbt_and_the_masked_vit_jits_and_differentiates(
 
 
 @pytest.mark.slow
-def test_every_loss_term_falls_when_overfitting_one_batch(tiny_config, tiny_batch):
+def test_every_loss_term_falls_when_overfitting_one_batch(tiny_config, tiny_batch, long_run_jit):
   """Adam on one fixed batch (and one fixed mask): each term ends well below where it started."""
   model = MaskFuser(tiny_config)
   inputs, labels = tiny_batch
@@ -140,12 +140,11 @@ def test_every_loss_term_falls_when_overfitting_one_batch(tiny_config, tiny_batc
     updates, opt_state = optimizer.update(grads, opt_state, params)
     return (optax.apply_updates(params, updates), opt_state), terms
 
-  @jax.jit
   def train(params):
     _, terms = jax.lax.scan(step, (params, optimizer.init(params)), None, length=100)
     return terms
 
-  terms = jax.device_get(train(params))
+  terms = jax.device_get(long_run_jit(train)(params))  # 100 steps in one program: compiled at -O1
   assert set(terms) >= {
       "waypoints", "depth", "semantics", "bev", "detection_heatmap", "detection_yaw",
       "detection_regression", "reconstruction_image", "reconstruction_lidar", "total",

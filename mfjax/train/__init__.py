@@ -2,13 +2,14 @@
 
 from mfjax.train.optimizer import learning_rate_schedule, make_optimizer
 from mfjax.train.parallel import DATA_AXIS, data_mesh, maybe_initialize_distributed, parallel_update, replicate, shard_batch
-from mfjax.train.state import TrainState, create_train_state
+from mfjax.train.state import TrainState, create_train_state, init_train_state
 from mfjax.train.step import make_update_fn, stage_masking
 
 __all__ = [
     "DATA_AXIS",
     "TrainState",
     "create_train_state",
+    "init_train_state",
     "data_mesh",
     "learning_rate_schedule",
     "make_optimizer",

@@ -22,24 +22,29 @@ class TrainState:
   rng: jax.Array  # [2] uint32 raw key; per-step keys are fold_in(rng, step)
 
 
-def create_train_state(model: MaskFuser, optimizer: optax.GradientTransformation, inputs: SensorInput, seed: int) -> TrainState:
-  """Initialises params (including the MAE decoder and reconstruction heads) and the optimizer.
+def init_train_state(model: MaskFuser, optimizer: optax.GradientTransformation, inputs: SensorInput,
+                     key: jax.Array) -> TrainState:
+  """The initial TrainState from a PRNG key, as a pure function (`create_train_state` is it, jitted).
 
   The parameter tree is the same for pretraining and imitation, so an
   imitation run can start from a pretraining checkpoint unchanged. CNN late
   fusion (the TransFuser baseline) has no tokens to mask and no decoder.
   """
   masked = model.config.model.late_fusion != "cnn"
+  init_key, mask_key, run_key = jax.random.split(key, 3)
+  params = model.init({"params": init_key, "masking": mask_key}, inputs, 0.5 if masked else 0.0, masked)
+  return TrainState(
+      params=params,
+      opt_state=optimizer.init(params),
+      step=jax.numpy.zeros((), jax.numpy.int32),
+      rng=jax.random.key_data(run_key),
+  )
 
-  @jax.jit  # one compiled program: run op by op, Flax's init dispatches (and compiles) thousands of small ops
-  def init(inputs: SensorInput, key: jax.Array) -> TrainState:
-    init_key, mask_key, run_key = jax.random.split(key, 3)
-    params = model.init({"params": init_key, "masking": mask_key}, inputs, 0.5 if masked else 0.0, masked)
-    return TrainState(
-        params=params,
-        opt_state=optimizer.init(params),
-        step=jax.numpy.zeros((), jax.numpy.int32),
-        rng=jax.random.key_data(run_key),
-    )
 
+def create_train_state(model: MaskFuser, optimizer: optax.GradientTransformation, inputs: SensorInput, seed: int) -> TrainState:
+  """Initialises params (including the MAE decoder and reconstruction heads) and the optimizer, in one jitted program.
+
+  Run op by op, Flax's init dispatches (and compiles) thousands of small ops.
+  """
+  init = jax.jit(lambda inputs, key: init_train_state(model, optimizer, inputs, key))
   return init(inputs, jax.random.key(seed))

@@ -40,7 +40,7 @@ class PointEnv(Env):
 
 
 @pytest.mark.slow
-def test_rollouts_fill_the_buffer_compile_once_and_the_waypoint_loss_falls():
+def test_rollouts_fill_the_buffer_compile_once_and_the_waypoint_loss_falls(long_run_jit):
   config = get_config("tiny")
   model = MaskFuser(config)
   env = VmapWrapper(PointEnv())  # batched: reset takes keys [N, 2]
@@ -64,7 +64,8 @@ def test_rollouts_fill_the_buffer_compile_once_and_the_waypoint_loss_falls():
   optimizer = make_optimizer(config.optimizer, 1000)
   update = make_update_fn(model, optimizer, "imitation")
   num_envs, rollout_steps, capacity = 4, 3, 20
-  iteration = jax.jit(make_train_iteration(env, frame_fn, policy_fn, update, rollout_steps, 4, batch_size=4))
+  # 4 updates per call, 12 calls: compiled at -O1 (tests/conftest.py)
+  iteration = long_run_jit(make_train_iteration(env, frame_fn, policy_fn, update, rollout_steps, 4, batch_size=4))
   loop = LoopState(
       train=create_train_state(model, optimizer, template_inputs, 0),
       env_state=env.reset(jax.random.split(jax.random.key(1), num_envs)),

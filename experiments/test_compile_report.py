@@ -1,0 +1,63 @@
+"""Benchmark (not a test): where the test suite's time goes, per test and in all, from a compile report.
+
+    MFJAX_TEST_COMPILE_REPORT=/tmp/report.jsonl python -m pytest -q
+    python -m experiments.test_compile_report /tmp/report.jsonl --top 25
+
+`tests/conftest.py` appends one JSON line per test to the report: its wall
+time and what JAX measured while it ran (`trace_s`: Python tracing to jaxprs,
+`lower_s`: jaxpr to StableHLO, `compile_s` and `compiles`: XLA compiles,
+`cache_hits`: programs read back from the persistent cache). This prints the
+slowest tests with those columns, and the totals over the suite: what share
+of the tests' time is compiling, what share is running. Subprocess tests
+show their wall time only (their compiles happen in another process).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+COLUMNS = ("wall_s", "trace_s", "lower_s", "compile_s", "compiles", "cache_hits")
+
+
+def read_report(path: str) -> list[dict]:
+  """The report's rows, one per test (the last row wins for a test that appears twice)."""
+  rows = {}
+  with open(path) as f:
+    for number, line in enumerate(f, 1):
+      try:
+        row = json.loads(line)
+      except json.JSONDecodeError as error:
+        raise ValueError(f"{path}:{number} is not a JSON line: {error}") from None
+      rows[row["test"]] = row
+  return list(rows.values())
+
+
+def format_report(rows: list[dict], top: int) -> str:
+  """A table of the `top` slowest tests and one of the totals, as text."""
+  rows = sorted(rows, key=lambda r: -r["wall_s"])
+  header = f"{'wall s':>8} {'trace s':>8} {'lower s':>8} {'compile s':>9} {'compiles':>8} {'hits':>5}  test"
+  lines = [header]
+  for r in rows[:top]:
+    lines.append(f"{r['wall_s']:8.1f} {r.get('trace_s', 0):8.1f} {r.get('lower_s', 0):8.1f} {r.get('compile_s', 0):9.1f} "
+                 f"{r.get('compiles', 0):8d} {r.get('cache_hits', 0):5d}  {r['test']}")
+  totals = {c: sum(r.get(c, 0) for r in rows) for c in COLUMNS}
+  wall = totals["wall_s"]
+  lines.append("")
+  lines.append(f"{len(rows)} tests, {wall:.0f} s of test time summed over workers")
+  for c in ("trace_s", "lower_s", "compile_s"):
+    lines.append(f"  {c}: {totals[c]:.0f} s ({100 * totals[c] / max(wall, 1e-9):.0f} %)")
+  lines.append(f"  compiles: {totals['compiles']}, persistent-cache hits: {totals['cache_hits']}")
+  return "\n".join(lines)
+
+
+def main(argv=None):
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument("report", help="the JSON-lines file that MFJAX_TEST_COMPILE_REPORT named")
+  parser.add_argument("--top", type=int, default=25, help="how many of the slowest tests to list")
+  args = parser.parse_args(argv)
+  print(format_report(read_report(args.report), args.top))
+
+
+if __name__ == "__main__":
+  main()
