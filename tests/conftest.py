@@ -72,9 +72,19 @@ def paper_config():
 
 
 def pytest_collection_modifyitems(config, items):
-  """Files with slow tests first, so that the long ones start early on the xdist workers (order otherwise kept)."""
-  slow_files = {item.path for item in items if item.get_closest_marker("slow")}
-  items.sort(key=lambda item: item.path not in slow_files)
+  """The costliest files first, so that the long ones start early on the xdist workers.
+
+  A file's cost is the largest `seconds` of its `slow` markers (`@pytest.mark.slow(seconds=300)`: about what the test
+  took in a run of the suite; 60 where a slow test names none; 0 for a file without slow tests). Order is otherwise
+  kept. xdist keeps this order only with `--no-loadscope-reorder` (pyproject.toml); by default `--dist loadfile`
+  sends the files with the most tests first.
+  """
+  cost: dict = {}
+  for item in items:
+    marker = item.get_closest_marker("slow")
+    if marker is not None:
+      cost[item.path] = max(cost.get(item.path, 0), marker.kwargs.get("seconds", 60))
+  items.sort(key=lambda item: -cost.get(item.path, 0))
 
 
 # Where a test's time goes: with MFJAX_TEST_COMPILE_REPORT=FILE, each test appends one JSON line to FILE with its

@@ -38,6 +38,7 @@ optimizer or loop (for evaluation and `--init_from`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import shutil
@@ -369,14 +370,19 @@ def load_config(run_dir: str) -> Config:
 
 def load_run(run_dir: str, step: Optional[int] = None) -> tuple[Config, Any, int]:
   """(config, params, step) of a saved run, e.g. to evaluate it; step None = the latest complete checkpoint."""
+  config, _, step = run_info(run_dir, step)
+  state, step = _restore_state(run_dir, _abstract_train_state(config), step)
+  return config, state.params, step
+
+
+@functools.lru_cache(maxsize=8)
+def _abstract_train_state(config: Config) -> Any:
+  """The shapes and dtypes of a run's TrainState (traced once per config in a process)."""
   from mfjax.models import build_model
   from mfjax.synthetic import random_batch
   from mfjax.train.optimizer import make_optimizer
-  from mfjax.train.state import create_train_state
+  from mfjax.train.state import init_train_state
 
-  config, _, step = run_info(run_dir, step)
   model, optimizer = build_model(config), make_optimizer(config.optimizer, config.train.steps)
-  abstract = jax.eval_shape(
-      lambda: create_train_state(model, optimizer, random_batch(jax.random.key(0), config, 1)[0], 0))
-  state, step = _restore_state(run_dir, abstract, step)
-  return config, state.params, step
+  return jax.eval_shape(
+      lambda: init_train_state(model, optimizer, random_batch(jax.random.key(0), config, 1)[0], jax.random.key(0)))

@@ -21,6 +21,10 @@ the latest one (in-loop runs also restore the envs, replay ring and rollout
 rng, so the resumed run ends where an uninterrupted one would);
 `init_from` starts from another run's parameters (pretraining -> imitation).
 
+In one process, runs of an equal (config, stage, mesh) share their model,
+optimizer and jitted programs (`_programs`): a resumed or repeated run traces
+and compiles nothing that an earlier one already did.
+
 The loop stops early, and raises, on a non-finite loss, gradient or update
 (NonFiniteError; the state is not saved, the last finite checkpoint is
 kept) and on SIGINT / SIGTERM (TrainingInterrupted, after the current step
@@ -29,6 +33,7 @@ and a final checkpoint); see mfjax.train.stops.
 
 from __future__ import annotations
 
+import functools
 import signal
 import time
 from collections.abc import Callable
@@ -43,7 +48,7 @@ from mfjax.train.checkpoint import Checkpointer, check_init_from, restore_params
 from mfjax.train.metrics import MetricsWriter
 from mfjax.train.optimizer import make_optimizer
 from mfjax.train.parallel import check_divisible, data_mesh, parallel_update, replicate, shard_batch
-from mfjax.train.state import TrainState, create_train_state
+from mfjax.train.state import TrainState, init_train_state
 from mfjax.train.stops import NonFiniteError, StopSignals, TrainingInterrupted, first_non_finite
 from mfjax.train.step import Stage, make_update_fn
 from mfjax.types import Labels, SensorInput
@@ -57,9 +62,11 @@ class _BatchSource:
   steps_per_call = 1
   frames_per_call = 0
 
-  def __init__(self, state, update, mesh, mode, batch_fn: BatchFn):
+  def __init__(self, state, programs: "_Programs", mesh, mode, batch_fn: BatchFn):
     self.state, self.mesh, self.mode, self.batch_fn = state, mesh, mode, batch_fn
-    self.step_fn = parallel_update(update, mesh, mode)
+    if programs.step_fn is None:
+      programs.step_fn = parallel_update(programs.update, mesh, mode)
+    self.step_fn = programs.step_fn
     if mode == "shard_map":
       self.state = replicate(state, mesh)
 
@@ -87,14 +94,18 @@ class _BatchSource:
 class _RolloutSource:
   """M updates per call, on frames the call itself records in the driving world."""
 
-  def __init__(self, state, update, mesh, config: Config, stage: Stage):
+  def __init__(self, state, programs: "_Programs", mesh, config: Config, stage: Stage):
     from mfjax.train.driving import DrivingWorld
 
     rollout = config.rollout
-    self.world = DrivingWorld(config, stage=stage)  # the stage's behaviour and augmentation
+    if programs.world is None:
+      programs.world = DrivingWorld(config, stage=stage)  # the stage's behaviour and augmentation
+    self.world = programs.world
     self.loop = self.world.init_loop(replicate(state, mesh), mesh, config.train.seed)
-    self.iteration = self.world.parallel_iteration(update, mesh, self.loop)
-    self.warm = self.world.parallel_warmup(mesh, self.loop)
+    if programs.iteration is None:  # their shardings are pinned to the loop's structure, the same for every run
+      programs.iteration = self.world.parallel_iteration(programs.update, mesh, self.loop)
+      programs.warm = self.world.parallel_warmup(mesh, self.loop)
+    self.iteration, self.warm = programs.iteration, programs.warm
     self.steps_per_call = rollout.updates_per_iteration
     self.frames_per_call = rollout.num_envs * rollout.frames_per_iteration
     self.warmup_frames = min(rollout.warmup_frames, rollout.replay_capacity)
@@ -122,6 +133,42 @@ class _RolloutSource:
 
   def save(self, checkpointer: Checkpointer, step: int) -> None:
     checkpointer.save(step, self.loop.train, loop=self._rest(self.loop), force=True)
+
+
+class _Programs:
+  """A run's model, optimizer and jitted programs, built once per (config, stage, mesh) in a process.
+
+  The jitted functions are built on first use (the in-loop ones need the
+  first run's loop for their shardings) and kept, so a second `run_training`
+  of an equal config in the same process (a resumed run, `init_from` runs,
+  tests) reuses their traces and compiled executables instead of tracing,
+  lowering and compiling everything again. The initialiser is shared by both
+  stages of a config (`_initialiser`).
+  """
+
+  def __init__(self, config: Config, stage: Stage):
+    self.model, self.optimizer, self.init, self.reinit_optimizer = _initialiser(config)
+    self.update = make_update_fn(self.model, self.optimizer, stage, axis_name="data")
+    self.step_fn: Optional[Callable] = None  # offline: parallel_update(update)
+    self.example: Optional[SensorInput] = None  # in the loop: a batch of synthetic inputs for init
+    self.world: Any = None  # in the loop: DrivingWorld and its two programs
+    self.iteration: Optional[Callable] = None
+    self.warm: Optional[Callable] = None
+
+
+@functools.lru_cache(maxsize=4)
+def _initialiser(config: Config) -> tuple[Any, Any, Callable, Callable]:
+  """(model, optimizer, init(inputs, key) -> TrainState, optimizer.init), the last two jitted."""
+  model = build_model(config)
+  optimizer = make_optimizer(config.optimizer, config.train.steps)
+  return model, optimizer, jax.jit(lambda inputs, key: init_train_state(model, optimizer, inputs, key)), \
+      jax.jit(optimizer.init)
+
+
+@functools.lru_cache(maxsize=4)
+def _programs(config: Config, stage: Stage, mesh: Any, mode: str, in_loop: bool) -> _Programs:
+  del mesh, mode, in_loop  # part of the key: the programs built for them differ
+  return _Programs(config, stage)
 
 
 def _crossed(before: int, after: int, every: int) -> bool:
@@ -175,23 +222,23 @@ def run_training(
     check_init_from(init_from, config)  # names differing config fields before anything is compiled
   checkpointer = Checkpointer(run_dir, config, resume=resume, stage=stage)  # the lock, held until the end
   try:
+    programs = _programs(config, stage, mesh, mode, in_loop)
     if in_loop:
       from mfjax.synthetic import random_batch
 
-      example = random_batch(jax.random.key(0), config, train.batch_size)[0]
+      if programs.example is None:  # an input batch for init: only its shapes matter
+        programs.example = jax.jit(lambda key: random_batch(key, config, train.batch_size)[0])(jax.random.key(0))
+      example = programs.example
     else:
       example, _ = batch_fn(0)
       if example.batch_size != train.batch_size:
         raise ValueError(f"batch_fn gives batches of {example.batch_size}, train.batch_size is {train.batch_size}")
-    model = build_model(config)
-    optimizer = make_optimizer(config.optimizer, train.steps)
-    state = create_train_state(model, optimizer, example, train.seed)
+    state = programs.init(example, jax.random.key(train.seed))
     if init_from is not None:
       state = state.replace(params=restore_params(init_from, state))
-      state = state.replace(opt_state=optimizer.init(state.params))
-    update = make_update_fn(model, optimizer, stage, axis_name="data")
-    source: Any = (_RolloutSource(state, update, mesh, config, stage) if in_loop
-                   else _BatchSource(state, update, mesh, mode, batch_fn))
+      state = state.replace(opt_state=programs.reinit_optimizer(state.params))
+    source: Any = (_RolloutSource(state, programs, mesh, config, stage) if in_loop
+                   else _BatchSource(state, programs, mesh, mode, batch_fn))
     if checkpointer.resume_step is not None:
       source.restore(checkpointer)
     else:
@@ -260,8 +307,9 @@ def train_loop(source: Any, checkpointer: Checkpointer, writer: MetricsWriter, t
   return source.state
 
 
+@functools.lru_cache(maxsize=8)
 def synthetic_batch_fn(config: Config, seed: int = 0) -> BatchFn:
-  """Synthetic frames (mfjax.synthetic) as a function of the step, for tests and benchmarks."""
+  """Synthetic frames (mfjax.synthetic) as a function of the step, for tests and benchmarks (one jit per config)."""
   from mfjax.synthetic import random_batch
 
   make = jax.jit(lambda step: random_batch(jax.random.fold_in(jax.random.key(seed), step), config, config.train.batch_size))

@@ -48,16 +48,24 @@ def test_pretrain_then_train_through_the_entry_points(tmp_path):
 def test_in_loop_run_killed_and_resumed_ends_where_an_uninterrupted_one_does(tmp_path, caplog):
   """Resume restores the envs, the replay ring and the rollout rng, so later frames and updates match.
 
-  The uninterrupted run (2 warm-up calls, 4 iterations) compiles its warm-up and its iteration once each.
+  The uninterrupted run (2 warm-up calls, 4 iterations) compiles its warm-up and its iteration once each; the
+  later runs of the same config in this process compile neither again (run_training keeps its programs).
   """
   config = get_config("tiny")
+
+  def compiled_programs():
+    return [r.getMessage().split(" with ")[0] for r in caplog.records if r.getMessage().startswith("Compiling jit(")]
+
   with jax.log_compiles(), caplog.at_level(logging.WARNING):
     full = run_training(config, "imitation", str(tmp_path / "full"), progress=False)
-  compiled = [r.getMessage().split(" with ")[0] for r in caplog.records if r.getMessage().startswith("Compiling jit(")]
-  assert compiled.count("Compiling jit(warmup_iteration)") == 1, compiled
-  assert compiled.count("Compiling jit(train_iteration)") == 1, compiled
-  run_training(config, "imitation", str(tmp_path / "split"), stop_at=2, progress=False)
-  resumed = run_training(config, "imitation", str(tmp_path / "split"), resume=True, progress=False)
+    compiled = compiled_programs()
+    assert compiled.count("Compiling jit(warmup_iteration)") == 1, compiled
+    assert compiled.count("Compiling jit(train_iteration)") == 1, compiled
+    caplog.clear()
+    run_training(config, "imitation", str(tmp_path / "split"), stop_at=2, progress=False)
+    resumed = run_training(config, "imitation", str(tmp_path / "split"), resume=True, progress=False)
+    compiled = compiled_programs()
+    assert not {"Compiling jit(warmup_iteration)", "Compiling jit(train_iteration)"} & set(compiled), compiled
   assert int(resumed.step) == int(full.step) == 4
   assert _max_diff(resumed.params, full.params) == 0.0
   full_rows = read_metrics(str(tmp_path / "full" / "metrics.jsonl"))
