@@ -74,16 +74,17 @@ def paper_config():
 def pytest_collection_modifyitems(config, items):
   """The costliest files first, so that the long ones start early on the xdist workers.
 
-  A file's cost is the largest `seconds` of its `slow` markers (`@pytest.mark.slow(seconds=300)`: about what the test
-  took in a run of the suite; 60 where a slow test names none; 0 for a file without slow tests). Order is otherwise
-  kept. xdist keeps this order only with `--no-loadscope-reorder` (pyproject.toml); by default `--dist loadfile`
-  sends the files with the most tests first.
+  A file's cost is the sum of its tests' `slow` markers' `seconds` (`@pytest.mark.slow(seconds=300)`: about what the
+  test took in a run of the suite; 60 where a slow test names none; 0 for other tests). Files go out costliest first,
+  which `--dist loadfile` turns into a longest-first schedule over the workers; order is otherwise kept. xdist keeps
+  this order only with `--no-loadscope-reorder` (pyproject.toml); by default it sends the files with the most tests
+  first.
   """
   cost: dict = {}
   for item in items:
     marker = item.get_closest_marker("slow")
     if marker is not None:
-      cost[item.path] = max(cost.get(item.path, 0), marker.kwargs.get("seconds", 60))
+      cost[item.path] = cost.get(item.path, 0) + marker.kwargs.get("seconds", 60)
   items.sort(key=lambda item: -cost.get(item.path, 0))
 
 

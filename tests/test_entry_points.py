@@ -10,6 +10,7 @@ import pytest
 from experiments import model_demo
 
 
+@pytest.mark.slow(seconds=130)
 def test_model_demo_runs_and_writes_its_pictures(tmp_path):
   model_demo.main(["--config", "tiny", "--steps", "3", "--batch_size", "2", "--out_dir", str(tmp_path)])
   summary = json.loads((tmp_path / "summary.json").read_text())

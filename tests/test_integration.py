@@ -10,7 +10,7 @@ from mfjax.sensors import LabelsToInfo, SensorConfig, make_observation_fn, to_mo
 from mfjax.sim import create_env, get_world_config
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=85)
 def test_env_frames_feed_the_model():
   config, world = get_config("tiny"), get_world_config("tiny")
   env = LabelsToInfo(create_env(world, batch_size=2, observation_fn=make_observation_fn(SensorConfig(config), world)))

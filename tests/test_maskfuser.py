@@ -124,7 +124,7 @@ def test_a_user_module_composing_mbt_and_the_masked_vit_jits_and_differentiates(
   assert polar.shape == (2, 4, 16, 16) and mask.shape == (2, 4 * 16 + 8 * 8)
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=115)
 def test_every_loss_term_falls_when_overfitting_one_batch(tiny_config, tiny_batch, long_run_jit):
   """Adam on one fixed batch (and one fixed mask): each term ends well below where it started."""
   model = MaskFuser(tiny_config)

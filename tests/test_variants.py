@@ -235,6 +235,7 @@ def host_params(abstract):
   return jax.tree_util.tree_map_with_path(draw, abstract)
 
 
+@pytest.mark.slow(seconds=35)
 @pytest.mark.parametrize("variant", UNIQUE_VARIANTS)
 def test_variant_trains_one_step(variant, fast_compiles, tiny_frames):
   """Forward and backward through the training objective in one compile: finite, and both inputs reach the loss.

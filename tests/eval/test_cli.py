@@ -18,7 +18,7 @@ def test_help_works():
     assert flag in out.stdout
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=190)
 def test_tiny_end_to_end_writes_json_markdown_and_gif(tmp_path):
   from experiments import closed_loop
   from mfjax.configs import get_config

@@ -108,7 +108,7 @@ def test_leaving_the_route_ends_it_as_deviated():
   assert route["ds"] == pytest.approx(route["rc"] * route["penalty"], rel=1e-5)
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=70)
 def test_braking_forever_ends_the_route_as_blocked():
   result = evaluate(ScriptedAgent(), ONE_LONG, 0.0, 1, WORLD, params=ScriptedPlan.make(0.0, 0.0, 1.0))
   route = result["routes"][0]

@@ -168,6 +168,7 @@ def _recount_red_lights(rec):
   return out
 
 
+@pytest.mark.slow(seconds=60)
 @pytest.mark.parametrize("preset", list(RUNS))
 def test_fuzzed_rollouts_stay_finite_on_the_map_and_count_infractions_exactly(preset):
   batch, steps = RUNS[preset]

@@ -1,7 +1,6 @@
 """Training on the driving world in the loop: the CLI stages, exact resume, the behaviour policy, bad input."""
 
 import json
-import logging
 import os
 
 import jax
@@ -18,7 +17,7 @@ def _max_diff(a, b):
   return max(float(np.max(np.abs(np.asarray(x) - np.asarray(y)))) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=340)
 def test_pretrain_then_train_through_the_entry_points(tmp_path):
   pre, imi = str(tmp_path / "pre"), str(tmp_path / "imi")
   main("pretrain", ["--config", "tiny", "--out_dir", pre, "--no_progress"])
@@ -32,9 +31,10 @@ def test_pretrain_then_train_through_the_entry_points(tmp_path):
   assert os.path.getsize(os.path.join(pre, "loss_curves.png")) > 5_000
   assert json.load(open(os.path.join(pre, "config.json")))["rollout"]["world"] == "tiny"
 
-  main("imitation", ["--config", "tiny", "--init_from", pre, "--out_dir", imi, "--no_progress", "--steps", "2"])
+  # The tiny preset's 4 steps: the same programs as the in-loop resume test below, which reuses them.
+  main("imitation", ["--config", "tiny", "--init_from", pre, "--out_dir", imi, "--no_progress"])
   rows = read_metrics(os.path.join(imi, "metrics.jsonl"))
-  assert [r["step"] for r in rows] == [1, 2] and "reconstruction_image" not in rows[0]
+  assert [r["step"] for r in rows] == [1, 2, 3, 4] and "reconstruction_image" not in rows[0]
   assert rows[0]["waypoints"] > 0
 
   # A second pretraining run into the same directory refuses before touching anything.
@@ -44,28 +44,22 @@ def test_pretrain_then_train_through_the_entry_points(tmp_path):
   assert sorted(os.listdir(os.path.join(pre, "checkpoints"))) == before
 
 
-@pytest.mark.slow
-def test_in_loop_run_killed_and_resumed_ends_where_an_uninterrupted_one_does(tmp_path, caplog):
+@pytest.mark.slow(seconds=240)
+def test_in_loop_run_killed_and_resumed_ends_where_an_uninterrupted_one_does(tmp_path):
   """Resume restores the envs, the replay ring and the rollout rng, so later frames and updates match.
 
-  The uninterrupted run (2 warm-up calls, 4 iterations) compiles its warm-up and its iteration once each; the
-  later runs of the same config in this process compile neither again (run_training keeps its programs).
+  All runs of one config in a process (here three, and any earlier test's) share one compiled warm-up and one
+  compiled iteration: run_training keeps its programs.
   """
+  from mfjax.train.loop import _programs
+  from mfjax.train.parallel import data_mesh
+
   config = get_config("tiny")
-
-  def compiled_programs():
-    return [r.getMessage().split(" with ")[0] for r in caplog.records if r.getMessage().startswith("Compiling jit(")]
-
-  with jax.log_compiles(), caplog.at_level(logging.WARNING):
-    full = run_training(config, "imitation", str(tmp_path / "full"), progress=False)
-    compiled = compiled_programs()
-    assert compiled.count("Compiling jit(warmup_iteration)") == 1, compiled
-    assert compiled.count("Compiling jit(train_iteration)") == 1, compiled
-    caplog.clear()
-    run_training(config, "imitation", str(tmp_path / "split"), stop_at=2, progress=False)
-    resumed = run_training(config, "imitation", str(tmp_path / "split"), resume=True, progress=False)
-    compiled = compiled_programs()
-    assert not {"Compiling jit(warmup_iteration)", "Compiling jit(train_iteration)"} & set(compiled), compiled
+  full = run_training(config, "imitation", str(tmp_path / "full"), progress=False)
+  run_training(config, "imitation", str(tmp_path / "split"), stop_at=2, progress=False)
+  resumed = run_training(config, "imitation", str(tmp_path / "split"), resume=True, progress=False)
+  programs = _programs(config, "imitation", data_mesh(1), "shard_map", True)
+  assert programs.warm._cache_size() == 1 and programs.iteration._cache_size() == 1
   assert int(resumed.step) == int(full.step) == 4
   assert _max_diff(resumed.params, full.params) == 0.0
   full_rows = read_metrics(str(tmp_path / "full" / "metrics.jsonl"))
@@ -129,7 +123,7 @@ def test_behaviour_policy_expert_dagger_and_noise():
   assert np.any(actions[:, :2] != reference[:, :2]) and np.array_equal(actions[:, 2], reference[:, 2])
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=95)
 def test_recorded_dataset_trains_through_the_entry_point(tmp_path):
   from experiments import record_dataset
 

@@ -48,7 +48,7 @@ def _held_out_frames(config, seed=123):
   return jax.tree.map(lambda x: x[rows], frames)
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=400)
 def test_reconstruction_and_held_out_waypoint_losses_fall(tmp_path):
   config = get_config("tiny", overrides=SMALL_LOOP)
   run_training(config, "pretrain", str(tmp_path / "pre"), progress=False)

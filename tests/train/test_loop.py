@@ -20,7 +20,7 @@ def config():
   return get_config("tiny")
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=170)
 def test_killed_and_resumed_run_ends_where_an_uninterrupted_one_does(config, tmp_path):
   batches = synthetic_batch_fn(config)
   full = run_training(config, "pretrain", str(tmp_path / "full"), batches, progress=False)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=180)
 @pytest.mark.parametrize("stage", ["pretrain"])
 def test_one_and_two_devices_agree(stage, subprocess_env):
   env = subprocess_env("--xla_force_host_platform_device_count=2")
@@ -25,7 +25,7 @@ def test_one_and_two_devices_agree(stage, subprocess_env):
     assert out[mode]["max_param_diff"] < 1e-5 + 1e-3 * out[mode]["max_param_change"], out[mode]
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=175)
 def test_in_loop_training_shards_envs_and_replay_over_two_devices(subprocess_env):
   env = subprocess_env("--xla_force_host_platform_device_count=2")
   script = os.path.join(os.path.dirname(__file__), "rollout_parallel_check.py")

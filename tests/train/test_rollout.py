@@ -39,7 +39,7 @@ class PointEnv(Env):
     return "none"
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=100)
 def test_rollouts_fill_the_buffer_compile_once_and_the_waypoint_loss_falls(long_run_jit):
   config = get_config("tiny")
   model = MaskFuser(config)
