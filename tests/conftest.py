@@ -28,10 +28,10 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
-# Programs that run many steps in one call (an update inside `lax.scan`) are compiled at -O1 instead: on the tiny
-# model, 20 Adam steps in a scan ran 2.1 s a step at -O0 and 0.18 s at -O1, for 79 s of compile against 62 s
-# (/work/probe/overfit2.py, BUILD_NOTES "Test suite speed"). One-shot programs stay at -O0, which compiles the tiny
-# update in 58 s against 86 s at -O1 and runs it in 398 against 185 ms.
+# Programs that run many model steps in one call (updates inside `lax.scan`) are compiled at -O1 instead: a scan of
+# 20 tiny imitation updates ran 4.2 s an update at -O0 and 0.36 s at -O1, for 81 s of compile against 65 s. One-shot
+# programs stay at -O0: the update alone compiles in 71 s against 94 s at -O1 and runs in 318 against 167 ms
+# (`python -m experiments.bench_compile_flags`, BUILD_NOTES "Test suite speed").
 LONG_RUN_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
 
 
