@@ -90,7 +90,7 @@ def pytest_collection_modifyitems(config, items):
 
 # Where a test's time goes: with MFJAX_TEST_COMPILE_REPORT=FILE, each test appends one JSON line to FILE with its
 # wall time and JAX's own measurements while it ran (tracing, lowering to StableHLO, XLA compiles and their count,
-# persistent-cache hits). `python -m experiments.test_compile_report FILE` sums them up.
+# persistent-cache hits). `python -m experiments.suite_report FILE` sums them up.
 _COMPILE_REPORT = os.environ.get("MFJAX_TEST_COMPILE_REPORT")
 _EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace_s", "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
            "/jax/core/compile/backend_compile_duration": "compile_s"}

@@ -42,7 +42,7 @@ HELP_MODULES = [
     "experiments.attention",
     "experiments.profile_train",
     "experiments.bench_compile_flags",
-    "experiments.test_compile_report",
+    "experiments.suite_report",
     "experiments.flop_estimate",
     "mfjax.sim.evaluate",
     "mfjax.sim.render",
@@ -79,7 +79,7 @@ def test_help(module, help_outputs):
 
 
 def test_the_compile_report_sums_its_rows_and_refuses_a_broken_line(tmp_path):
-  from experiments.test_compile_report import format_report, read_report
+  from experiments.suite_report import format_report, read_report
 
   path = tmp_path / "report.jsonl"
   path.write_text('{"test": "a", "wall_s": 10.0, "compile_s": 6.0, "compiles": 2}\n'

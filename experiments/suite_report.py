@@ -1,7 +1,7 @@
 """Benchmark (not a test): where the test suite's time goes, per test and in all, from a compile report.
 
     MFJAX_TEST_COMPILE_REPORT=/tmp/report.jsonl python -m pytest -q
-    python -m experiments.test_compile_report /tmp/report.jsonl --top 25
+    python -m experiments.suite_report /tmp/report.jsonl --top 25
 
 `tests/conftest.py` appends one JSON line per test to the report: its wall
 time and what JAX measured while it ran (`trace_s`: Python tracing to jaxprs,
