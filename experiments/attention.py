@@ -33,7 +33,6 @@ def main(argv=None) -> str:
   parser.add_argument("--out", default="docs/attention.png")
   args = parser.parse_args(argv)
 
-  import jax
   import jax.numpy as jnp
   import numpy as np
 

@@ -54,7 +54,7 @@ def estimate(c) -> dict[str, float]:
   mbt = 0
   for s in range(2):
     h, w = cam.height // 2**(s+2), cam.width // 2**(s+2); S = lid.bev_size // 2**(s+2); d = m.mbt_dim
-    wp, R = m.mbt_polar_columns[s], m.mbt_depth_bins[s]; k = wp // w; g = m.mbt_fusion_grid[s] or S
+    wp, R = m.mbt_polar_columns[s], m.mbt_depth_bins[s]; g = m.mbt_fusion_grid[s] or S
     ci = m.stage_widths[s]
     f = dense(h*w, ci, d) + m.mbt_column_layers * w * tlayer(h, h, d, m.mlp_ratio, False)
     f += m.mbt_decoder_layers * wp * tlayer(R, h, d, m.mlp_ratio, True)

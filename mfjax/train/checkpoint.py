@@ -378,11 +378,8 @@ def load_run(run_dir: str, step: Optional[int] = None) -> tuple[Config, Any, int
 @functools.lru_cache(maxsize=8)
 def _abstract_train_state(config: Config) -> Any:
   """The shapes and dtypes of a run's TrainState (traced once per config in a process)."""
-  from mfjax.models import build_model
   from mfjax.synthetic import random_batch
-  from mfjax.train.optimizer import make_optimizer
-  from mfjax.train.state import init_train_state
+  from mfjax.train.state import config_initialiser
 
-  model, optimizer = build_model(config), make_optimizer(config.optimizer, config.train.steps)
-  return jax.eval_shape(
-      lambda: init_train_state(model, optimizer, random_batch(jax.random.key(0), config, 1)[0], jax.random.key(0)))
+  init = config_initialiser(config)[2]
+  return jax.eval_shape(lambda: init(random_batch(jax.random.key(0), config, 1)[0], jax.random.key(0)))

@@ -43,12 +43,10 @@ import jax
 from tqdm.auto import tqdm
 
 from mfjax.configs import Config, ConfigError, TrainConfig
-from mfjax.models import build_model
 from mfjax.train.checkpoint import Checkpointer, check_init_from, restore_params
 from mfjax.train.metrics import MetricsWriter
-from mfjax.train.optimizer import make_optimizer
 from mfjax.train.parallel import check_divisible, data_mesh, parallel_update, replicate, shard_batch
-from mfjax.train.state import TrainState, init_train_state
+from mfjax.train.state import TrainState, config_initialiser
 from mfjax.train.stops import NonFiniteError, StopSignals, TrainingInterrupted, first_non_finite
 from mfjax.train.step import Stage, make_update_fn
 from mfjax.types import Labels, SensorInput
@@ -143,26 +141,17 @@ class _Programs:
   of an equal config in the same process (a resumed run, `init_from` runs,
   tests) reuses their traces and compiled executables instead of tracing,
   lowering and compiling everything again. The initialiser is shared by both
-  stages of a config (`_initialiser`).
+  stages of a config and with `load_run` (`config_initialiser`).
   """
 
   def __init__(self, config: Config, stage: Stage):
-    self.model, self.optimizer, self.init, self.reinit_optimizer = _initialiser(config)
+    self.model, self.optimizer, self.init, self.reinit_optimizer = config_initialiser(config)
     self.update = make_update_fn(self.model, self.optimizer, stage, axis_name="data")
     self.step_fn: Optional[Callable] = None  # offline: parallel_update(update)
     self.example: Optional[SensorInput] = None  # in the loop: a batch of synthetic inputs for init
     self.world: Any = None  # in the loop: DrivingWorld and its two programs
     self.iteration: Optional[Callable] = None
     self.warm: Optional[Callable] = None
-
-
-@functools.lru_cache(maxsize=4)
-def _initialiser(config: Config) -> tuple[Any, Any, Callable, Callable]:
-  """(model, optimizer, init(inputs, key) -> TrainState, optimizer.init), the last two jitted."""
-  model = build_model(config)
-  optimizer = make_optimizer(config.optimizer, config.train.steps)
-  return model, optimizer, jax.jit(lambda inputs, key: init_train_state(model, optimizer, inputs, key)), \
-      jax.jit(optimizer.init)
 
 
 @functools.lru_cache(maxsize=4)

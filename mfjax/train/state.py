@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
-from typing import Any
+import functools
+from typing import Any, Callable
 
 import flax.struct
 import jax
 import optax
 
-from mfjax.models import MaskFuser
+from mfjax.configs import Config
+from mfjax.models import MaskFuser, build_model
+from mfjax.train.optimizer import make_optimizer
 from mfjax.types import SensorInput
 
 
@@ -48,3 +51,16 @@ def create_train_state(model: MaskFuser, optimizer: optax.GradientTransformation
   """
   init = jax.jit(lambda inputs, key: init_train_state(model, optimizer, inputs, key))
   return init(inputs, jax.random.key(seed))
+
+
+@functools.lru_cache(maxsize=4)
+def config_initialiser(config: Config) -> tuple[Any, optax.GradientTransformation, Callable, Callable]:
+  """(model, optimizer, init(inputs, key) -> TrainState, optimizer.init) of a run's config, the last two jitted.
+
+  Built once per config in a process, so training runs and `load_run` of the
+  same config share one trace (and one compile) of the initialiser.
+  """
+  model = build_model(config)
+  optimizer = make_optimizer(config.optimizer, config.train.steps)
+  return model, optimizer, jax.jit(lambda inputs, key: init_train_state(model, optimizer, inputs, key)), \
+      jax.jit(optimizer.init)
