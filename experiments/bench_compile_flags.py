@@ -2,6 +2,8 @@
 
     python -m experiments.bench_compile_flags                       # tiny preset, levels 0,1,3
     python -m experiments.bench_compile_flags --levels 0,1 --scan_steps 20 --repeats 3
+    python -m experiments.bench_compile_flags --levels 0 --programs init,update \
+        --extra xla_cpu_use_fusion_emitters=false --extra xla_cpu_parallel_codegen_split_count=1
 
 For each backend optimisation level (`xla_backend_optimization_level`, LLVM's
 -O level; XLA's default is 3), passed per program as `jax.jit(...,
@@ -15,8 +17,10 @@ process, it compiles and runs three programs of the preset's model:
 and prints compile seconds and the median run time over `--repeats` calls
 (ms per update for `update` and `scan`). `--expensive_passes off` adds
 `xla_llvm_disable_expensive_passes` to every level (the test suite's
-setting). This is how the test suite's flags were chosen (tests/conftest.py:
--O0 for one-shot programs, -O1 for long scans).
+setting). Each `--extra KEY=VALUE[,KEY=VALUE...]` adds a row per level and
+program with those XLA debug options on top (values `true`/`false`, integers or
+strings, as `compiler_options` takes them). This is how the test suite's flags
+were chosen (tests/conftest.py: -O0 for one-shot programs, -O1 for long scans).
 """
 
 from __future__ import annotations
@@ -44,6 +48,18 @@ def _compile_and_time(fn, args, options, repeats):
   return compile_s, float(np.median(times))
 
 
+def _parse_extra(text: str) -> dict:
+  options = {}
+  for item in filter(None, text.split(",")):
+    key, sep, value = item.partition("=")
+    if not sep or not key.startswith("xla_"):
+      raise SystemExit(f"--extra wants xla_KEY=VALUE[,...], got {item!r}")
+    lowered = value.lower()
+    options[key] = True if lowered == "true" else False if lowered == "false" else (
+        int(value) if value.lstrip("-").isdigit() else value)
+  return options
+
+
 def main(argv=None):
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--preset", default="tiny")
@@ -51,6 +67,8 @@ def main(argv=None):
   parser.add_argument("--scan_steps", type=int, default=20)
   parser.add_argument("--repeats", type=int, default=3)
   parser.add_argument("--expensive_passes", choices=("on", "off"), default="off")
+  parser.add_argument("--programs", default="init,update,scan", help="which of init,update,scan to compile")
+  parser.add_argument("--extra", action="append", default=[], help="xla_KEY=VALUE[,...]: another row set")
   args = parser.parse_args(argv)
 
   config = get_config(args.preset)
@@ -72,19 +90,24 @@ def main(argv=None):
 
   print(f"{args.preset} preset, batch {inputs.batch_size}, backend {jax.default_backend()}, "
         f"expensive LLVM passes {args.expensive_passes}, {args.repeats} repeats")
-  print("| level | program | compile s | run ms (median) | ms per update |")
-  print("|---|---|---|---|---|")
+  extras = [{}] + [_parse_extra(text) for text in args.extra]
+  wanted = set(args.programs.split(","))
+  programs = [p for p in (("init", init_fn, (inputs,), 0),
+                          ("update", lambda s, i, l: update(s, i, l, ids), (state, inputs, labels), 1),
+                          ("scan", scan_fn, (state, inputs, labels), args.scan_steps)) if p[0] in wanted]
+  print("| level | extra options | program | compile s | run ms (median) | ms per update |")
+  print("|---|---|---|---|---|---|")
   for level in (int(x) for x in args.levels.split(",")):
-    options = {"xla_backend_optimization_level": level}
-    if args.expensive_passes == "off":
-      options["xla_llvm_disable_expensive_passes"] = True
-    for name, fn, fn_args, updates in (
-        ("init", init_fn, (inputs,), 0),
-        ("update", lambda s, i, l: update(s, i, l, ids), (state, inputs, labels), 1),
-        ("scan", scan_fn, (state, inputs, labels), args.scan_steps)):
-      compile_s, run_s = _compile_and_time(fn, fn_args, options, args.repeats)
-      per_update = f"{1000 * run_s / updates:.0f}" if updates else "-"
-      print(f"| {level} | {name} | {compile_s:.1f} | {1000 * run_s:.0f} | {per_update} |", flush=True)
+    for extra in extras:
+      options = {"xla_backend_optimization_level": level}
+      if args.expensive_passes == "off":
+        options["xla_llvm_disable_expensive_passes"] = True
+      options.update(extra)
+      label = ", ".join(f"{k}={v}" for k, v in extra.items()) or "-"
+      for name, fn, fn_args, updates in programs:
+        compile_s, run_s = _compile_and_time(fn, fn_args, options, args.repeats)
+        per_update = f"{1000 * run_s / updates:.0f}" if updates else "-"
+        print(f"| {level} | {label} | {name} | {compile_s:.1f} | {1000 * run_s:.0f} | {per_update} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -1,15 +1,20 @@
 """Shared test setup: XLA CPU compile flags, strict rank promotion, a compilation cache, tiny configs.
 
 The suite is dominated by XLA CPU compiles of small programs, so tests run
-with XLA's cheapest backend settings (`TEST_XLA_FLAGS`: LLVM at -O0, no
-expensive LLVM passes). They change how fast code is generated, not what it
-computes; subprocess tests get them from the `subprocess_env` fixture.
+with XLA's cheapest backend settings (`TEST_XLA_FLAGS`: XLA CPU's older
+LLVM-IR fusion emitters instead of the MLIR ones, LLVM at -O0, no expensive
+LLVM passes). They change how fast code is generated, not what it computes
+(the tiny imitation update's new parameters are bit-identical either way);
+subprocess tests get them from the `subprocess_env` fixture.
 """
 
 import os
 import tempfile
 
-TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+# The MLIR fusion emitters spend most of a compile uniquing MLIR attributes: the tiny imitation update compiled in
+# 44.6 s with them and 10.2 s without, and ran in 251 against 225 ms (`python -m experiments.bench_compile_flags`).
+TEST_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0 "
+                  "--xla_llvm_disable_expensive_passes=true")
 # Read by XLA when the CPU backend starts, i.e. at the first computation: before any test runs.
 os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
 
@@ -28,10 +33,10 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
-# Programs that run many model steps in one call (updates inside `lax.scan`) are compiled at -O1 instead: a scan of
-# 20 tiny imitation updates ran 4.2 s an update at -O0 and 0.36 s at -O1, for 81 s of compile against 65 s. One-shot
-# programs stay at -O0: the update alone compiles in 71 s against 94 s at -O1 and runs in 318 against 167 ms
-# (`python -m experiments.bench_compile_flags`, BUILD_NOTES "Test suite speed").
+# Programs that run many model steps in one call (updates inside `lax.scan`) are compiled at -O1 instead: with the
+# flags above, a scan of 10 tiny imitation updates compiled in 10.7 s at -O0 and ran 1.68 s an update, against 43.5 s
+# and 0.22 s at -O1, so -O1 wins from about 23 steps on. One-shot programs stay at -O0: the update alone compiles in
+# 10.2 s against 35.7 s at -O1 (`python -m experiments.bench_compile_flags`, BUILD_NOTES "Test suite speed").
 LONG_RUN_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
 
 
