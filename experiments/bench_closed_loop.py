@@ -1,7 +1,7 @@
 """Closed-loop speed: the fixed batch against the slot pool on a whole suite with the shipped model.
 
-    python -m experiments.bench_closed_loop                  # longset6 x 4 mask ratios, embedded model, both in full
-    python -m experiments.bench_closed_loop --old chunks     # the fixed batch timed over a few chunks only
+    python -m experiments.bench_closed_loop --repeats 3              # longset6 x 4 ratios x 3, embedded model, both in full
+    python -m experiments.bench_closed_loop --repeats 3 --old chunks # the fixed batch timed over a few chunks only
     python -m experiments.bench_closed_loop --suite smoke --mask_ratios 0 --slots 1 --split
 
 Runs `evaluate` twice on the same episodes (mask ratios x repeats x routes)
@@ -10,7 +10,8 @@ with the embedded model (`mfjax/assets/cpu_imitation`, or --checkpoint):
   * old: `slots=None`, one slot per episode, no refills; the batch runs
     until its last episode ends;
   * new: `slots=B` (--slots), ended episodes replaced by pending ones
-    between chunks.
+    between chunks. It refuses to run when B is not below the episode
+    count (nothing would be refilled: the two modes would be one batch).
 
 Per mode it prints the median wall seconds of a chunk, env-s per wall-s
 (B x simulated s per wall s: every slot, live or dead, costs the same
@@ -52,14 +53,19 @@ def main(argv=None) -> dict:
   import numpy as np
 
   from mfjax.eval import evaluate, get_suite, model_agent, time_split
-  from mfjax.eval.closed_loop import DEFAULT_SLOTS
+  from mfjax.eval.closed_loop import DEFAULT_SLOTS, as_world
   from mfjax.train.export import EMBEDDED_MODEL, load_model
 
-  config, params, label = load_model(args.checkpoint or EMBEDDED_MODEL)
-  agent = model_agent(config, params, name=label)
   suite = get_suite(args.suite)
   ratios = [float(x) for x in args.mask_ratios.split(",")]
   slots = DEFAULT_SLOTS if args.slots is None else args.slots
+  episodes = len(suite.routes(as_world(args.world))) * len(ratios) * args.repeats
+  if slots >= episodes:
+    raise SystemExit(f"--slots {slots} >= the {episodes} episodes ({args.suite} routes x {len(ratios)} ratios x "
+                     f"{args.repeats} repeats): the pool would refill nothing and both modes would run the same "
+                     "batch; pass --slots below the episode count or more --repeats")
+  config, params, label = load_model(args.checkpoint or EMBEDDED_MODEL)
+  agent = model_agent(config, params, name=label)
   common = dict(chunk_s=args.chunk_s, verbose=not args.quiet)
   print(f"devices {jax.devices()}  suite {suite.tag}  world {args.world}  model {label} ({config.name})  "
         f"ratios {ratios} x repeats {args.repeats}", flush=True)

@@ -2,8 +2,7 @@
 
     python -m experiments.bench_compile_flags                       # tiny preset, levels 0,1,3
     python -m experiments.bench_compile_flags --levels 0,1 --scan_steps 20 --repeats 3
-    python -m experiments.bench_compile_flags --levels 0 --programs init,update \
-        --extra xla_cpu_use_fusion_emitters=false --extra xla_cpu_parallel_codegen_split_count=1
+    python -m experiments.bench_compile_flags --levels 0,1 --programs init,update --extra xla_cpu_use_fusion_emitters=false
 
 For each backend optimisation level (`xla_backend_optimization_level`, LLVM's
 -O level; XLA's default is 3), passed per program as `jax.jit(...,

@@ -11,7 +11,7 @@ subprocess tests get them from the `subprocess_env` fixture.
 import os
 import tempfile
 
-# The MLIR fusion emitters spend most of a compile uniquing MLIR attributes: the tiny imitation update compiled in
+# The MLIR fusion emitters spend much of a compile uniquing MLIR attributes: the tiny imitation update compiled in
 # 44.6 s with them and 10.2 s without, and ran in 251 against 225 ms (`python -m experiments.bench_compile_flags`).
 TEST_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0 "
                   "--xla_llvm_disable_expensive_passes=true")
