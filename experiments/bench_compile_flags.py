@@ -25,6 +25,7 @@ were chosen (tests/conftest.py: -O0 for one-shot programs, -O1 for long scans).
 from __future__ import annotations
 
 import argparse
+import json
 import time
 
 import jax
@@ -48,14 +49,16 @@ def _compile_and_time(fn, args, options, repeats):
 
 
 def _parse_extra(text: str) -> dict:
+  """'xla_a=false,xla_b=2' -> {'xla_a': False, 'xla_b': 2}: JSON values (true/false, numbers), else strings."""
   options = {}
   for item in filter(None, text.split(",")):
     key, sep, value = item.partition("=")
     if not sep or not key.startswith("xla_"):
       raise SystemExit(f"--extra wants xla_KEY=VALUE[,...], got {item!r}")
-    lowered = value.lower()
-    options[key] = True if lowered == "true" else False if lowered == "false" else (
-        int(value) if value.lstrip("-").isdigit() else value)
+    try:
+      options[key] = json.loads(value)
+    except ValueError:
+      options[key] = value
   return options
 
 
