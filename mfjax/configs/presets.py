@@ -163,7 +163,9 @@ TINY = Config(
     loss=LossConfig(),
     optimizer=OptimizerConfig(learning_rate=1e-3),
     train=TrainConfig(batch_size=4, steps=4, log_every=1, checkpoint_every=2, keep_checkpoints=2),
-    rollout=RolloutConfig(world="tiny", num_envs=2, frames_per_iteration=1, replay_capacity=8, warmup_frames=4),
+    # The in-loop learning test's world: 4 envs, a ring of 64 (its runs differ from the preset only
+    # in fields no program reads, so they reuse the programs of the tests that run the preset).
+    rollout=RolloutConfig(world="tiny", num_envs=4, frames_per_iteration=1, replay_capacity=64, warmup_frames=56),
 )
 
 PRESETS: dict[str, Config] = {"paper": PAPER, "cpu": CPU, "cpu_2026a": CPU_2026A, "tiny": TINY}

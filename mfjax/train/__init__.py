@@ -1,8 +1,8 @@
 """Training: state, the paper's optimizer, the pure data-parallel update, in-loop rollouts on the driving world, checkpoints, the CLI."""
 
-from mfjax.train.optimizer import learning_rate_schedule, make_optimizer
+from mfjax.train.optimizer import decay_step, learning_rate_schedule, make_optimizer, set_decay_step
 from mfjax.train.parallel import DATA_AXIS, data_mesh, maybe_initialize_distributed, parallel_update, replicate, shard_batch
-from mfjax.train.state import TrainState, create_train_state, init_train_state
+from mfjax.train.state import TrainState, create_train_state, init_train_state, program_config
 from mfjax.train.step import make_update_fn, stage_masking
 
 __all__ = [
@@ -11,12 +11,15 @@ __all__ = [
     "create_train_state",
     "init_train_state",
     "data_mesh",
+    "decay_step",
     "learning_rate_schedule",
     "make_optimizer",
     "make_update_fn",
     "maybe_initialize_distributed",
     "parallel_update",
+    "program_config",
     "replicate",
+    "set_decay_step",
     "shard_batch",
     "stage_masking",
 ]

@@ -21,9 +21,11 @@ the latest one (in-loop runs also restore the envs, replay ring and rollout
 rng, so the resumed run ends where an uninterrupted one would);
 `init_from` starts from another run's parameters (pretraining -> imitation).
 
-In one process, runs of an equal (config, stage, mesh) share their model,
-optimizer and jitted programs (`_programs`): a resumed or repeated run traces
-and compiles nothing that an earlier one already did.
+In one process, runs of an equal (program config, stage, mesh) share their
+model, optimizer and jitted programs (`_programs`): a resumed or repeated run,
+or one that differs only in its length, logging, checkpoints or seed
+(`mfjax.train.state.program_config`), traces and compiles nothing that an
+earlier one already did.
 
 The loop stops early, and raises, on a non-finite loss, gradient or update
 (NonFiniteError; the state is not saved, the last finite checkpoint is
@@ -46,7 +48,7 @@ from mfjax.configs import Config, ConfigError, TrainConfig
 from mfjax.train.checkpoint import Checkpointer, check_init_from, restore_params
 from mfjax.train.metrics import MetricsWriter
 from mfjax.train.parallel import check_divisible, data_mesh, parallel_update, replicate, shard_batch
-from mfjax.train.state import TrainState, config_initialiser
+from mfjax.train.state import TrainState, config_initialiser, program_config
 from mfjax.train.stops import NonFiniteError, StopSignals, TrainingInterrupted, first_non_finite
 from mfjax.train.step import Stage, make_update_fn
 from mfjax.types import Labels, SensorInput
@@ -97,7 +99,7 @@ class _RolloutSource:
 
     rollout = config.rollout
     if programs.world is None:
-      programs.world = DrivingWorld(config, stage=stage)  # the stage's behaviour and augmentation
+      programs.world = DrivingWorld(programs.config, stage=stage)  # the stage's behaviour and augmentation
     self.world = programs.world
     self.loop = self.world.init_loop(replicate(state, mesh), mesh, config.train.seed)
     if programs.iteration is None:  # their shardings are pinned to the loop's structure, the same for every run
@@ -134,18 +136,20 @@ class _RolloutSource:
 
 
 class _Programs:
-  """A run's model, optimizer and jitted programs, built once per (config, stage, mesh) in a process.
+  """A run's model, optimizer and jitted programs, built once per (program config, stage, mesh) in a process.
 
   The jitted functions are built on first use (the in-loop ones need the
   first run's loop for their shardings) and kept, so a second `run_training`
-  of an equal config in the same process (a resumed run, `init_from` runs,
-  tests) reuses their traces and compiled executables instead of tracing,
-  lowering and compiling everything again. The initialiser is shared by both
-  stages of a config and with `load_run` (`config_initialiser`).
+  of an equal program config in the same process (a resumed run, `init_from`
+  runs, a run of another length, tests) reuses their traces and compiled
+  executables instead of tracing, lowering and compiling everything again.
+  The initialiser is shared by both stages of a config and with `load_run`
+  (`config_initialiser`).
   """
 
   def __init__(self, config: Config, stage: Stage):
-    self.model, self.optimizer, self.init, self.reinit_optimizer = config_initialiser(config)
+    self.config = config  # program_config(the first run's config)
+    self.model, self.optimizer, _, _ = config_initialiser(config)
     self.update = make_update_fn(self.model, self.optimizer, stage, axis_name="data")
     self.step_fn: Optional[Callable] = None  # offline: parallel_update(update)
     self.example: Optional[SensorInput] = None  # in the loop: a batch of synthetic inputs for init
@@ -211,7 +215,8 @@ def run_training(
     check_init_from(init_from, config)  # names differing config fields before anything is compiled
   checkpointer = Checkpointer(run_dir, config, resume=resume, stage=stage)  # the lock, held until the end
   try:
-    programs = _programs(config, stage, mesh, mode, in_loop)
+    programs = _programs(program_config(config), stage, mesh, mode, in_loop)
+    _, _, init, reinit_optimizer = config_initialiser(config)  # the same program, this run's decay step
     if in_loop:
       from mfjax.synthetic import random_batch
 
@@ -222,10 +227,10 @@ def run_training(
       example, _ = batch_fn(0)
       if example.batch_size != train.batch_size:
         raise ValueError(f"batch_fn gives batches of {example.batch_size}, train.batch_size is {train.batch_size}")
-    state = programs.init(example, jax.random.key(train.seed))
+    state = init(example, jax.random.key(train.seed))
     if init_from is not None:
       state = state.replace(params=restore_params(init_from, state))
-      state = state.replace(opt_state=programs.reinit_optimizer(state.params))
+      state = state.replace(opt_state=reinit_optimizer(state.params))
     source: Any = (_RolloutSource(state, programs, mesh, config, stage) if in_loop
                    else _BatchSource(state, programs, mesh, mode, batch_fn))
     if checkpointer.resume_step is not None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Any, Callable
 
@@ -11,7 +12,7 @@ import optax
 
 from mfjax.configs import Config
 from mfjax.models import MaskFuser, build_model
-from mfjax.train.optimizer import make_optimizer
+from mfjax.train.optimizer import decay_step, make_optimizer, set_decay_step
 from mfjax.types import SensorInput
 
 
@@ -53,14 +54,52 @@ def create_train_state(model: MaskFuser, optimizer: optax.GradientTransformation
   return init(inputs, jax.random.key(seed))
 
 
-@functools.lru_cache(maxsize=4)
-def config_initialiser(config: Config) -> tuple[Any, optax.GradientTransformation, Callable, Callable]:
-  """(model, optimizer, init(inputs, key) -> TrainState, optimizer.init) of a run's config, the last two jitted.
+# Fields that no compiled program reads (the loop, the checkpointer and the seeds
+# passed in at run time read them), and the values `program_config` gives them.
+PROGRAM_FREE_FIELDS = {
+    "train": {"steps": 1, "log_every": 1, "checkpoint_every": 1, "keep_checkpoints": 1, "seed": 0},
+    "rollout": {"warmup_frames": 0},
+}
 
-  Built once per config in a process, so training runs and `load_run` of the
-  same config share one trace (and one compile) of the initialiser.
+
+def program_config(config: Config) -> Config:
+  """`config` with the fields that no compiled program reads set to fixed values (`PROGRAM_FREE_FIELDS`).
+
+  Runs whose configs differ only in their length, logging, checkpointing,
+  seed or warm-up build equal models and programs from it, so in one process
+  they share one trace and one compile of each (`config_initialiser`,
+  `mfjax.train.loop`). The run's length enters the programs only through
+  the optimizer state's decay step, which is a value (`set_decay_step`).
   """
+  return dataclasses.replace(config, **{section: dataclasses.replace(getattr(config, section), **fields)
+                                        for section, fields in PROGRAM_FREE_FIELDS.items()})
+
+
+@functools.lru_cache(maxsize=4)
+def _initialiser(config: Config) -> tuple[Any, optax.GradientTransformation, Callable, Callable]:
   model = build_model(config)
   optimizer = make_optimizer(config.optimizer, config.train.steps)
   return model, optimizer, jax.jit(lambda inputs, key: init_train_state(model, optimizer, inputs, key)), \
       jax.jit(optimizer.init)
+
+
+def config_initialiser(config: Config) -> tuple[Any, optax.GradientTransformation, Callable, Callable]:
+  """(model, optimizer, init(inputs, key) -> TrainState, init_optimizer(params)) of a run's config.
+
+  The model and optimizer are those of `program_config(config)`, built once
+  per program config in a process, so training runs and `load_run` of
+  configs that differ only in length, logging, seed or warm-up share one trace (and
+  one compile) of the initialiser. The two functions run it jitted and place
+  the decay of `config.train.steps` in the optimizer state they return.
+  """
+  model, optimizer, init, init_optimizer = _initialiser(program_config(config))
+  step = decay_step(config.optimizer, config.train.steps)
+
+  def init_state(inputs: SensorInput, key: jax.Array) -> TrainState:
+    state = init(inputs, key)
+    return state.replace(opt_state=set_decay_step(state.opt_state, step))
+
+  def reinit_optimizer(params: Any) -> Any:
+    return set_decay_step(init_optimizer(params), step)
+
+  return model, optimizer, init_state, reinit_optimizer

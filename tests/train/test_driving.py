@@ -1,4 +1,9 @@
-"""Training on the driving world in the loop: the CLI stages, exact resume, the behaviour policy, bad input."""
+"""Training on the driving world in the loop: the CLI stages, exact resume, the behaviour policy, bad input, learning.
+
+The tests share the tiny preset's compiled programs (run_training keeps them
+per program config in a process), so they stay in one file, in this order: the
+entry-point test compiles both stages, the later ones reuse them.
+"""
 
 import json
 import os
@@ -9,8 +14,13 @@ import numpy as np
 import pytest
 
 from mfjax.configs import ConfigError, get_config
-from mfjax.train import read_metrics, run_training
+from mfjax.models import MaskFuser
+from mfjax.train import load_run, program_config, read_metrics, run_training
 from mfjax.train.cli import main
+from mfjax.train.driving import DrivingWorld
+from mfjax.train.loop import _programs
+from mfjax.train.parallel import data_mesh
+from mfjax.train.rollout import make_rollout
 
 
 def _max_diff(a, b):
@@ -24,8 +34,8 @@ def test_pretrain_then_train_through_the_entry_points(tmp_path):
   rows = read_metrics(os.path.join(pre, "metrics.jsonl"))
   assert [r["step"] for r in rows] == [1, 2, 3, 4]
   assert all(r["reconstruction_image"] > 0 and r["reconstruction_lidar"] > 0 for r in rows)
-  # 4 warm-up frames, then 2 envs x 1 frame per iteration into a ring of 8.
-  assert [r["buffer_size"] for r in rows] == [6.0, 8.0, 8.0, 8.0]
+  # 56 warm-up frames, then 4 envs x 1 frame per iteration into a ring of 64.
+  assert [r["buffer_size"] for r in rows] == [60.0, 64.0, 64.0, 64.0]
   assert all(np.isfinite(r["total"]) and r["samples_per_s"] > 0 and r["frames_per_s"] > 0 for r in rows)
   assert sorted(os.listdir(os.path.join(pre, "checkpoints"))) == ["2", "4"]
   assert os.path.getsize(os.path.join(pre, "loss_curves.png")) > 5_000
@@ -51,14 +61,11 @@ def test_in_loop_run_killed_and_resumed_ends_where_an_uninterrupted_one_does(tmp
   All runs of one config in a process (here three, and any earlier test's) share one compiled warm-up and one
   compiled iteration: run_training keeps its programs.
   """
-  from mfjax.train.loop import _programs
-  from mfjax.train.parallel import data_mesh
-
   config = get_config("tiny")
   full = run_training(config, "imitation", str(tmp_path / "full"), progress=False)
   run_training(config, "imitation", str(tmp_path / "split"), stop_at=2, progress=False)
   resumed = run_training(config, "imitation", str(tmp_path / "split"), resume=True, progress=False)
-  programs = _programs(config, "imitation", data_mesh(1), "shard_map", True)
+  programs = _programs(program_config(config), "imitation", data_mesh(1), "shard_map", True)
   assert programs.warm._cache_size() == 1 and programs.iteration._cache_size() == 1
   assert int(resumed.step) == int(full.step) == 4
   assert _max_diff(resumed.params, full.params) == 0.0
@@ -85,11 +92,8 @@ def test_bad_arguments_fail_before_anything_is_written(tmp_path):
 def test_behaviour_policy_expert_dagger_and_noise():
   """beta 0: exactly the expert; beta 1: the learner's waypoints through the PID; noise stays in the action box."""
   from mfjax.control import ControllerConfig, init_controller, pid_control
-  from mfjax.models import MaskFuser
   from mfjax.synthetic import random_batch
   from mfjax.train import create_train_state, make_optimizer
-  from mfjax.train.driving import DrivingWorld
-  from mfjax.train.parallel import data_mesh
 
   config = get_config("tiny", overrides=["rollout.dagger_beta=1.0"])
   model = MaskFuser(config)
@@ -101,7 +105,7 @@ def test_behaviour_policy_expert_dagger_and_noise():
   assert bool(np.all(policy_state.learner_drives))
   frames = jax.jit(world.frame_fn)(env_state)
   inputs, labels = frames
-  assert inputs.image.shape == (2, 32, 128, 3) and labels.waypoints.shape == (2, 4, 2)
+  assert inputs.image.shape == (4, 32, 128, 3) and labels.waypoints.shape == (4, 4, 2)
   np.testing.assert_array_equal(labels.waypoints, env_state.info["expert_waypoints"])
   key = jax.random.key(3)
 
@@ -136,3 +140,60 @@ def test_recorded_dataset_trains_through_the_entry_point(tmp_path):
   main("imitation", ["--config", "tiny", "--dataset", data, "--steps", "2", "--out_dir", run, "--no_progress"])
   rows = read_metrics(os.path.join(run, "metrics.jsonl"))
   assert [r["step"] for r in rows] == [1, 2] and "frames_per_s" not in rows[0]
+
+
+# Learning in the loop: 120 pretraining then 120 imitation steps of the tiny model at batch 4 on frames
+# rendered in the loop (the preset's 4 envs, one frame each per update, a ring of 64), after 64 warm-up
+# frames. Only the length and warm-up differ from the preset: the same programs as the tests above.
+LEARNING_LOOP = ["train.steps=120", "train.checkpoint_every=120", "rollout.warmup_frames=64"]
+
+
+def _first_last(rows, key):
+  values = np.array([row[key] for row in rows])
+  return float(values[:10].mean()), float(values[-10:].mean())
+
+
+def _held_out_frames(config, seed=123):
+  """64 expert frames of 4 other envs, every 9th of their first 136 (the span 16 + 120 training frames cover)."""
+  world = DrivingWorld(config)
+  loop = world.init_loop(None, data_mesh(1), seed)
+  env_state, policy = jax.tree.map(lambda x: x[0], (loop.env_state, loop.policy_state))
+  rollout = jax.jit(make_rollout(world.env, world.frame_fn, world.policy_fn, 136, config.rollout.action_repeat))
+  _, _, frames, _ = rollout(None, env_state, policy, jax.random.key(seed))
+  rows = (jnp.arange(0, 136, 9)[:, None] * 4 + jnp.arange(4)[None, :]).reshape(-1)  # time-major rows
+  return jax.tree.map(lambda x: x[rows], frames)
+
+
+@pytest.mark.slow(seconds=200)
+def test_reconstruction_and_held_out_waypoint_losses_fall(tmp_path):
+  """The MAE reconstruction losses and the held-out waypoint error fall.
+
+  Reconstruction: means of the first and last 10 logged training losses must
+  fall below 0.7x. Waypoints: the training loss is not comparable over time
+  here, because the episodes start at rest (near-zero waypoints) and speed up,
+  so the frames get harder as the run goes on. The waypoint L1 is measured
+  instead on a fixed set of held-out frames (other envs, spread over the same
+  span of episode time as training saw), with the parameters imitation starts
+  from and ends with; it must fall below 0.85x. Both thresholds were chosen
+  for the cpu preset (0.85 after one measured run there: 2.14 m -> 1.51 m) and
+  kept unchanged when the test moved to the tiny preset, before its first run.
+  """
+  config = get_config("tiny", overrides=LEARNING_LOOP)
+  assert config.rollout.num_envs == 4 and config.rollout.replay_capacity == 64 and config.train.batch_size == 4
+  run_training(config, "pretrain", str(tmp_path / "pre"), progress=False)
+  rows = read_metrics(str(tmp_path / "pre" / "metrics.jsonl"))
+  assert len(rows) == 120
+  for key in ("reconstruction_image", "reconstruction_lidar"):
+    first, last = _first_last(rows, key)
+    assert last < 0.7 * first, (key, first, last)
+
+  run_training(config, "imitation", str(tmp_path / "imi"), init_from=str(tmp_path / "pre"), progress=False)
+  for stage in ("pretrain", "imitation"):  # one compile of each program, whichever runs of the file came first
+    programs = _programs(program_config(config), stage, data_mesh(1), "shard_map", True)
+    assert programs.warm._cache_size() == 1 and programs.iteration._cache_size() == 1, stage
+  inputs, labels = _held_out_frames(config)
+  model = MaskFuser(config)
+  l1 = jax.jit(lambda p: jnp.mean(jnp.abs(model.apply(p, inputs)[0].waypoints - labels.waypoints)))
+  start, end = float(l1(load_run(str(tmp_path / "pre"))[1])), float(l1(load_run(str(tmp_path / "imi"))[1]))
+  print(f"held-out waypoint L1: {start:.3f} m -> {end:.3f} m (ratio {end / start:.3f})")
+  assert end < 0.85 * start, ("held-out waypoint L1 (m)", start, end)

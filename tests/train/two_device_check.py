@@ -1,0 +1,99 @@
+"""Run with XLA_FLAGS=--xla_force_host_platform_device_count=2: 1-device vs 2-device updates, and the in-loop iteration on 2.
+
+`python two_device_check.py STAGE STEPS` prints one JSON line with two parts
+(one process, so the tiny model's initialiser is traced and compiled once):
+
+* "update": per mode (shard_map, pmap), the loss curve and the max |param
+  difference| to the single-device reference after the same STEPS steps of
+  STAGE on the same global batch. Plain SGD is used so that parameter
+  differences are gradient differences (AdamW's first steps are nearly
+  sign(g) and would magnify rounding of near-zero gradients); the optimizer
+  is elementwise after the pmean anyway.
+* "in_loop": three imitation iterations of the tiny preset's in-loop
+  training on 2 devices, no warm-up: the loop arrays' global shapes and
+  shardings, per-device buffer fill, whether the two devices' envs differ,
+  and the losses.
+"""
+
+import json
+import sys
+
+import jax
+import numpy as np
+import optax
+
+from mfjax.configs import get_config
+from mfjax.models import MaskFuser
+from mfjax.synthetic import random_batch
+from mfjax.train import create_train_state, data_mesh, make_optimizer, make_update_fn, parallel_update, replicate, shard_batch
+from mfjax.train.driving import DrivingWorld
+
+
+def _max_abs(pairs) -> float:
+  return max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in pairs)
+
+
+def update_check(model, state0, stage: str, steps: int) -> dict:
+  config = model.config
+  inputs, labels = random_batch(jax.random.key(0), config, config.train.batch_size)
+  reference_update = jax.jit(make_update_fn(model, optax.sgd(0.05), stage))
+  ids = np.arange(config.train.batch_size, dtype=np.int32)
+  state, losses = state0, []
+  for _ in range(steps):
+    state, metrics = reference_update(state, inputs, labels, ids)
+    losses.append(float(metrics["total"]))
+  reference = state.params
+  out = {"reference": losses}
+  for mode, devices in (("shard_map", 2), ("pmap", 2)):
+    mesh = data_mesh(devices)
+    step = parallel_update(make_update_fn(model, optax.sgd(0.05), stage, axis_name="data"), mesh, mode)
+    state = replicate(state0, mesh) if mode == "shard_map" else state0
+    batch_in, batch_labels = (shard_batch(inputs, mesh), shard_batch(labels, mesh)) if mode == "shard_map" else (inputs, labels)
+    curve = []
+    for _ in range(steps):
+      state, metrics = step(state, batch_in, batch_labels)
+      curve.append(float(metrics["total"]))
+    leaves = [jax.tree.leaves(t) for t in (state.params, reference, state0.params)]
+    out[f"{mode}_{devices}"] = {"losses": curve, "max_param_diff": _max_abs(zip(leaves[0], leaves[1])),
+                                "max_param_change": _max_abs(zip(leaves[1], leaves[2]))}
+  return out
+
+
+def in_loop_check(model, state) -> dict:
+  mesh = data_mesh(2)
+  optimizer = make_optimizer(model.config.optimizer, model.config.train.steps)
+  world = DrivingWorld(model.config)
+  loop = world.init_loop(replicate(state, mesh), mesh, seed=0)
+  iteration = world.parallel_iteration(make_update_fn(model, optimizer, "imitation", axis_name="data"), mesh, loop)
+  losses = []
+  for _ in range(3):
+    loop, metrics = iteration(loop)
+    losses.append(float(metrics["total"]))
+  image = loop.buffer.data[0].image
+  positions = np.asarray(loop.env_state.pipeline_state.ego.position)  # [2 devices, envs per device, 2]
+  return {
+      "image_shape": list(image.shape),
+      "image_sharding_devices": len(image.sharding.device_set),
+      "image_shard_shape": list(image.addressable_shards[0].data.shape),
+      "buffer_size": np.asarray(loop.buffer.size).tolist(),
+      "buffer_size_metric": float(metrics["buffer_size"]),
+      "envs_differ": bool(np.abs(positions[0] - positions[1]).max() > 1e-3),
+      "params_replicated": all(len(x.sharding.device_set) == 2 and x.sharding.is_fully_replicated
+                               for x in jax.tree.leaves(loop.train.params)),
+      "steps": int(loop.train.step),
+      "losses": losses,
+  }
+
+
+def main(stage: str, steps: int) -> None:
+  config = get_config("tiny")
+  model = MaskFuser(config)
+  optimizer = make_optimizer(config.optimizer, config.train.steps)
+  state = create_train_state(model, optimizer, random_batch(jax.random.key(0), config, 1)[0], 0)  # one initialiser
+  sgd_state = state.replace(opt_state=optax.sgd(0.05).init(state.params))
+  print(json.dumps({"devices": jax.device_count(), "update": update_check(model, sgd_state, stage, steps),
+                    "in_loop": in_loop_check(model, state)}))
+
+
+if __name__ == "__main__":
+  main(sys.argv[1], int(sys.argv[2]))
