@@ -47,36 +47,51 @@ def frame_count(recordings: dict, slot: int) -> int:
 
 def write_route_gif(path: str, recordings: dict, slot: int, towns, world_config, title: str = "", fps: int = 4,
                     view_m: float = 40.0) -> int:
-  """Writes the GIF of recorded slot `slot`; returns the number of frames."""
+  """Writes the GIF of recorded slot `slot`; returns the number of frames.
+
+  One figure serves every frame: the sensor panels' images are replaced in
+  place and only the top-down view is redrawn.
+  """
   import imageio.v2 as imageio
 
   outputs = recordings.get("outputs") or {}
   has_network = "image" in outputs
+
+  def panel_images(t):
+    return [outputs["image"][t, slot], lidar_rgb(outputs["lidar_bev"][t, slot]),
+            BEV_COLOURS[outputs["bev"][t, slot].astype(int)],
+            SEMANTIC_COLOURS[outputs["semantics"][t, slot].astype(int)], outputs["depth"][t, slot]]
+
+  if has_network:
+    fig = plt.figure(figsize=(12, 5.6), dpi=70)
+    grid = fig.add_gridspec(3, 4)
+    top = fig.add_subplot(grid[:, :2])
+    names = ("camera (as seen)", "LiDAR BEV", "pred. BEV", "pred. semantics", "pred. depth")
+    cells = (grid[0, 2:], grid[1, 2], grid[1, 3], grid[2, 2], grid[2, 3])
+    artists = []
+    for name, cell, image in zip(names, cells, panel_images(0)):
+      ax = fig.add_subplot(cell)
+      artists.append(ax.imshow(image, cmap="magma" if image.ndim == 2 else None, vmin=0,
+                               vmax=1 if image.ndim == 2 else None, interpolation="nearest", aspect="auto"))
+      ax.set_title(name, fontsize=8)
+      ax.set_xticks([])
+      ax.set_yticks([])
+  else:
+    fig, top = plt.subplots(figsize=(5.6, 5.6), dpi=70)
   frames = []
-  for t in range(frame_count(recordings, slot)):
-    world = jax.tree.map(lambda x: np.asarray(x[t, slot]), recordings["world"])
-    waypoints = outputs["waypoints"][t, slot] if has_network else recordings["expert_waypoints"][t, slot]
-    if has_network:
-      fig = plt.figure(figsize=(12, 5.6), dpi=70)
-      grid = fig.add_gridspec(3, 4)
-      top = fig.add_subplot(grid[:, :2])
-      panels = [("camera (as seen)", fig.add_subplot(grid[0, 2:]), outputs["image"][t, slot]),
-                ("LiDAR BEV", fig.add_subplot(grid[1, 2]), lidar_rgb(outputs["lidar_bev"][t, slot])),
-                ("pred. BEV", fig.add_subplot(grid[1, 3]), BEV_COLOURS[outputs["bev"][t, slot].astype(int)]),
-                ("pred. semantics", fig.add_subplot(grid[2, 2]), SEMANTIC_COLOURS[outputs["semantics"][t, slot].astype(int)]),
-                ("pred. depth", fig.add_subplot(grid[2, 3]), outputs["depth"][t, slot])]
-      for name, ax, image in panels:
-        ax.imshow(image, cmap="magma" if image.ndim == 2 else None, vmin=0, vmax=1 if image.ndim == 2 else None,
-                  interpolation="nearest", aspect="auto")
-        ax.set_title(name, fontsize=8)
-        ax.set_xticks([])
-        ax.set_yticks([])
-    else:
-      fig, top = plt.subplots(figsize=(5.6, 5.6), dpi=70)
-    render_state(towns, world, world_config, ax=top, view_m=view_m, waypoints=waypoints,
-                 title=f"{title}  t={float(world.time):.1f}s  v={float(world.ego.speed):.1f}m/s  "
-                       f"RC={float(world.progress.completion):.1f}%")
-    frames.append(figure_to_array(fig))
+  try:
+    for t in range(frame_count(recordings, slot)):
+      world = jax.tree.map(lambda x: np.asarray(x[t, slot]), recordings["world"])
+      waypoints = outputs["waypoints"][t, slot] if has_network else recordings["expert_waypoints"][t, slot]
+      if has_network:
+        for artist, image in zip(artists, panel_images(t)):
+          artist.set_data(image)
+      top.cla()
+      render_state(towns, world, world_config, ax=top, view_m=view_m, waypoints=waypoints,
+                   title=f"{title}  t={float(world.time):.1f}s  v={float(world.ego.speed):.1f}m/s  "
+                         f"RC={float(world.progress.completion):.1f}%")
+      frames.append(figure_to_array(fig))
+  finally:
     plt.close(fig)
   imageio.mimsave(path, frames, duration=1.0 / fps, loop=0)
   return len(frames)
