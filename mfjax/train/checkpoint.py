@@ -266,7 +266,15 @@ class Checkpointer:
     if abstract_loop is not None:
       items["loop"] = ocp.args.StandardRestore(_abstract(abstract_loop))
     _verify(self.directory, step, tuple(items))
-    restored = self.manager.restore(step, args=ocp.args.Composite(**items))
+    try:
+      restored = self.manager.restore(step, args=ocp.args.Composite(**items))
+    except ValueError as error:
+      if "do not match" not in str(error):
+        raise
+      raise CheckpointMismatchError(
+          f"{self.directory} step {step}: the saved state's tree differs from this run's, so it cannot be resumed "
+          f"(a run saved before the optimizer state held its decay step, or by another optimizer). Its params "
+          f"still load: start a new run from them with --init_from. Orbax: {str(error)[:600]}") from error
     return restored["state"] if abstract_loop is None else (restored["state"], restored["loop"])
 
   def wait(self) -> None:
@@ -322,22 +330,6 @@ def run_info(run_dir: str, step: Optional[int] = None) -> tuple[Config, Optional
   return config_from_dict(run["config"]), run.get("stage"), chosen
 
 
-def _restore_state(run_dir: str, abstract_state: Any, step: Optional[int]) -> tuple[Any, int]:
-  """The verified `state` item of a run's checkpoint at `step` (None: the latest complete one), and that step."""
-  directory = os.path.join(os.path.abspath(run_dir), "checkpoints")
-  chosen, broken = latest_complete_step(directory, step)
-  _warn_broken(directory, broken, chosen)
-  if chosen is None:
-    raise FileNotFoundError(f"no complete checkpoint in {directory}")
-  _verify(directory, chosen, ("state",))
-  manager = _read_only_manager(run_dir)
-  try:
-    restored = manager.restore(chosen, args=ocp.args.Composite(state=ocp.args.StandardRestore(_abstract(abstract_state))))
-  finally:
-    manager.close()
-  return restored["state"], int(chosen)
-
-
 def check_init_from(run_dir: str, config: Config, step: Optional[int] = None) -> None:
   """Raises CheckpointMismatchError naming every camera/lidar/model field in which run_dir's network differs."""
   saved, _, _ = run_info(run_dir, step)
@@ -347,8 +339,34 @@ def check_init_from(run_dir: str, config: Config, step: Optional[int] = None) ->
         f"--init_from {run_dir}: its network differs from this run's in: {'; '.join(changed)} (saved -> this run)")
 
 
-def restore_params(run_dir: str, abstract_state: Any, step: Optional[int] = None, config: Optional[Config] = None) -> Any:
-  """Params of a saved run (for `--init_from`), restored into the structure of `abstract_state`.
+def _restore_params(run_dir: str, abstract_params: Any, step: Optional[int]) -> tuple[Any, int]:
+  """The verified params of a run's checkpoint at `step` (None: the latest complete one), and that step.
+
+  Only the params are read (orbax's partial restore of the `state` item), so
+  a run whose optimizer state has another structure (saved by an earlier
+  mfjax, or with another optimizer) still loads for evaluation and init_from.
+  """
+  directory = os.path.join(os.path.abspath(run_dir), "checkpoints")
+  chosen, broken = latest_complete_step(directory, step)
+  _warn_broken(directory, broken, chosen)
+  if chosen is None:
+    raise FileNotFoundError(f"no complete checkpoint in {directory}")
+  _verify(directory, chosen, ("state",))
+  device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+  target = {"params": jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), abstract_params)}
+  restore_args = jax.tree.map(lambda x: ocp.ArrayRestoreArgs(sharding=x.sharding, global_shape=x.shape, dtype=x.dtype),
+                              target)
+  manager = _read_only_manager(run_dir)
+  try:
+    restored = manager.restore(chosen, args=ocp.args.Composite(
+        state=ocp.args.PyTreeRestore(target, restore_args=restore_args, partial_restore=True)))
+  finally:
+    manager.close()
+  return restored["state"]["params"], int(chosen)
+
+
+def restore_params(run_dir: str, abstract_params: Any, step: Optional[int] = None, config: Optional[Config] = None) -> Any:
+  """Params of a saved run (for `--init_from`), restored into the structure of `abstract_params`.
 
   With `config`, the saved run must have the same camera, lidar and model
   fields (CheckpointMismatchError naming those that differ) instead of a
@@ -356,7 +374,7 @@ def restore_params(run_dir: str, abstract_state: Any, step: Optional[int] = None
   """
   if config is not None:
     check_init_from(run_dir, config, step)
-  return _restore_state(run_dir, abstract_state, step)[0].params
+  return _restore_params(run_dir, abstract_params, step)[0]
 
 
 def load_config(run_dir: str) -> Config:
@@ -371,8 +389,8 @@ def load_config(run_dir: str) -> Config:
 def load_run(run_dir: str, step: Optional[int] = None) -> tuple[Config, Any, int]:
   """(config, params, step) of a saved run, e.g. to evaluate it; step None = the latest complete checkpoint."""
   config, _, step = run_info(run_dir, step)
-  state, step = _restore_state(run_dir, _abstract_train_state(config), step)
-  return config, state.params, step
+  params, step = _restore_params(run_dir, _abstract_train_state(config).params, step)
+  return config, params, step
 
 
 @functools.lru_cache(maxsize=8)

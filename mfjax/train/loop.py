@@ -229,7 +229,7 @@ def run_training(
         raise ValueError(f"batch_fn gives batches of {example.batch_size}, train.batch_size is {train.batch_size}")
     state = init(example, jax.random.key(train.seed))
     if init_from is not None:
-      state = state.replace(params=restore_params(init_from, state))
+      state = state.replace(params=restore_params(init_from, state.params))
       state = state.replace(opt_state=reinit_optimizer(state.params))
     source: Any = (_RolloutSource(state, programs, mesh, config, stage) if in_loop
                    else _BatchSource(state, programs, mesh, mode, batch_fn))

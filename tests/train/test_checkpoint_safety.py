@@ -13,7 +13,7 @@ import orbax.checkpoint as ocp
 import pytest
 
 from mfjax.configs import get_config
-from mfjax.train.checkpoint import (CheckpointMismatchError, Checkpointer, _restore_state, restore_params, run_info)
+from mfjax.train.checkpoint import (CheckpointMismatchError, Checkpointer, _restore_params, restore_params, run_info)
 from mfjax.train.integrity import IntegrityError
 from mfjax.train.run_lock import RunLockedError
 
@@ -77,7 +77,7 @@ def test_config_json_is_rewritten_on_a_fresh_start_and_checked_against_the_check
 def test_init_from_a_run_of_another_network_names_the_config_fields(config, tmp_path):
   _run(tmp_path, get_config("tiny", overrides=["model.token_dim=16", "model.decoder_dim=16"]))
   with pytest.raises(CheckpointMismatchError, match=r"model\.decoder_dim: 16 -> 32; model\.token_dim: 16 -> 32"):
-    restore_params(str(tmp_path), _state(), config=config)
+    restore_params(str(tmp_path), _state()["params"], config=config)
 
 
 def test_flipped_bytes_in_any_saved_file_fail_naming_the_file(config, tmp_path):
@@ -91,7 +91,7 @@ def test_flipped_bytes_in_any_saved_file_fail_naming_the_file(config, tmp_path):
   data[10:60] = bytes(255 - b for b in data[10:60])  # 50 flipped bytes, same length
   target.write_bytes(bytes(data))
   with pytest.raises(IntegrityError, match=f"{target.name} is corrupted"):
-    _restore_state(str(tmp_path), _state(), None)
+    _restore_params(str(tmp_path), _state()["params"], None)
   with pytest.raises(IntegrityError, match=f"{target.name} is corrupted"):
     Checkpointer(str(tmp_path), config, resume=True, stage="pretrain").restore(_state())
 
@@ -101,12 +101,12 @@ def test_a_half_written_step_falls_back_to_the_latest_complete_one(config, tmp_p
   os.remove(tmp_path / "checkpoints" / "4" / "sha256.json")  # as if killed before the save finished
   os.makedirs(tmp_path / "checkpoints" / "6" / "state")  # a bare directory with a plain step name
   with pytest.warns(UserWarning) as caught:
-    state, step = _restore_state(str(tmp_path), _state(), None)
-  assert step == 2 and float(state["params"]["w"][0, 0]) == 2.0
+    params, step = _restore_params(str(tmp_path), _state()["params"], None)
+  assert step == 2 and float(params["w"][0, 0]) == 2.0
   text = " ".join(str(w.message) for w in caught)
   assert "checkpoints/6" in text and "checkpoints/4" in text and "sha256.json" in text
   with pytest.raises(FileNotFoundError, match="checkpoints/4 cannot be used"):
-    _restore_state(str(tmp_path), _state(), 4)
+    _restore_params(str(tmp_path), _state()["params"], 4)
   with pytest.warns(UserWarning, match="moved it to"):
     resumed = Checkpointer(str(tmp_path), config, resume=True, stage="pretrain")
   assert resumed.resume_step == 2 and sorted(os.listdir(tmp_path / "checkpoints")) == ["2"]
@@ -132,5 +132,20 @@ def test_checkpoints_of_the_first_format_still_load_with_a_warning(config, tmp_p
   (tmp_path / "config.json").write_text(json.dumps(config_to_dict(config)))
   assert run_info(str(tmp_path)) == (config, None, 3)
   with pytest.warns(UserWarning, match="without checksums"):
-    state, step = _restore_state(str(tmp_path), _state(), None)
-  assert step == 3 and float(state["params"]["w"][0, 0]) == 3.0
+    params, step = _restore_params(str(tmp_path), _state()["params"], None)
+  assert step == 3 and float(params["w"][0, 0]) == 3.0
+
+
+def test_params_load_from_a_state_of_another_tree_but_resuming_it_is_refused(config, tmp_path):
+  """E.g. a run saved before the optimizer state held its decay step: evaluation and init_from read the params only."""
+  older = dict(_state(5.0), opt_state={"count": jnp.zeros((), jnp.int32)})
+  checkpointer = Checkpointer(str(tmp_path), config, stage="pretrain")
+  checkpointer.save(2, older, force=True)
+  checkpointer.close()
+  params, step = _restore_params(str(tmp_path), _state()["params"], None)
+  assert step == 2 and float(params["w"][0, 0]) == 5.0 and set(params) == {"w", "b"}
+  np.testing.assert_array_equal(restore_params(str(tmp_path), _state()["params"], config=config)["b"], np.arange(3.0))
+  resumed = Checkpointer(str(tmp_path), config, resume=True, stage="pretrain")
+  with pytest.raises(CheckpointMismatchError, match="cannot be resumed.*--init_from"):
+    resumed.restore(_state())
+  resumed.close()
