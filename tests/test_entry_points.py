@@ -43,6 +43,7 @@ HELP_MODULES = [
     "experiments.profile_train",
     "experiments.bench_compile_flags",
     "experiments.suite_report",
+    "experiments.results_ci",
     "experiments.flop_estimate",
     "mfjax.sim.evaluate",
     "mfjax.sim.render",

@@ -23,7 +23,7 @@ rng, so the resumed run ends where an uninterrupted one would);
 
 In one process, runs of an equal (program config, stage, mesh) share their
 model, optimizer and jitted programs (`_programs`): a resumed or repeated run,
-or one that differs only in its length, logging, checkpoints or seed
+or one that differs only in its length, logging, checkpoints, seed or warm-up
 (`mfjax.train.state.program_config`), traces and compiles nothing that an
 earlier one already did.
 

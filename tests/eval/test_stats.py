@@ -1,0 +1,76 @@
+"""Bootstrap intervals over routes: exact cases, a plain-numpy reference, coverage, pairing, per-route tables."""
+
+import json
+
+import numpy as np
+import pytest
+
+from experiments import results_ci
+from mfjax.eval.stats import mean_ci, paired_difference_ci, per_route
+
+
+def test_a_constant_has_a_zero_width_interval_and_bad_input_is_named():
+  ci = mean_ci([3.5] * 12)
+  assert (ci.mean, ci.low, ci.high, ci.n) == (3.5, 3.5, 3.5, 12)
+  with pytest.raises(ValueError, match="at least 2"):
+    mean_ci([1.0])
+  with pytest.raises(ValueError, match="finite"):
+    mean_ci([1.0, np.nan])
+  with pytest.raises(ValueError, match="same routes"):
+    paired_difference_ci([1.0, 2.0], [1.0, 2.0, 3.0])
+
+
+def test_the_interval_is_the_percentile_of_resampled_means():
+  """Against a plain loop: the same resamples (numpy's generator, seed 0), quantiles of their means."""
+  x = np.array([10.0, 55.0, 60.0, 62.0, 70.0, 88.0, 100.0, 35.0])
+  rng = np.random.default_rng(0)
+  rows = rng.integers(0, len(x), size=(2000, len(x)))
+  means = sorted(float(np.mean([x[i] for i in row])) for row in rows)
+  low, high = np.quantile(means, [0.025, 0.975])
+  ci = mean_ci(x, resamples=2000, seed=0)
+  assert ci.mean == pytest.approx(x.mean()) and ci.low == pytest.approx(low) and ci.high == pytest.approx(high)
+  assert ci.low < ci.mean < ci.high
+
+
+def test_95_percent_intervals_of_12_routes_cover_the_true_mean_about_95_percent_of_the_time():
+  """400 simulated suites of 12 normal per-route scores. The percentile bootstrap is known to under-cover for
+  small n (about 0.91 expected at n = 12); the band [0.86, 0.98] was set from that before the first run."""
+  rng = np.random.default_rng(1)
+  covered = []
+  for k in range(400):
+    ci = mean_ci(rng.normal(60.0, 20.0, 12), resamples=2000, seed=k)
+    covered.append(ci.low <= 60.0 <= ci.high)
+  assert 0.86 <= np.mean(covered) <= 0.98, np.mean(covered)
+
+
+def test_pairing_removes_the_spread_routes_share():
+  """b = a + 2 on every route plus a little noise: the paired interval is tight around 2, the unpaired one is not."""
+  rng = np.random.default_rng(2)
+  a = rng.uniform(0.0, 100.0, 12)
+  b = a + 2.0 + rng.normal(0.0, 0.5, 12)
+  paired = paired_difference_ci(a, b)
+  assert paired.low < 2.0 < paired.high and paired.high - paired.low < 1.5
+  assert mean_ci(b).high - mean_ci(b).low > 20.0
+
+
+def _rows():
+  rows = []
+  for ratio, offset in ((0.0, 0.0), (0.5, -10.0)):
+    for route in range(3):
+      for repeat in range(2):
+        rows.append({"mask_ratio": ratio, "index": route, "repeat": repeat, "ds": 50.0 + 10 * route + repeat + offset,
+                     "rc": 100.0})
+  return rows
+
+
+def test_per_route_means_over_repeats_and_the_markdown_table(capsys, tmp_path):
+  table = per_route(_rows())
+  np.testing.assert_allclose(table[0.0], [50.5, 60.5, 70.5])
+  np.testing.assert_allclose(table[0.5], [40.5, 50.5, 60.5])
+  with pytest.raises(ValueError, match="different numbers of repeats"):
+    per_route(_rows()[:-1])
+  path = tmp_path / "results.json"
+  path.write_text(json.dumps({"model-x": {"repeats": 2, "routes": _rows()}}))
+  results_ci.main([str(path)])
+  out = capsys.readouterr().out
+  assert "| model-x | 0.5 | 3 x 2 | 50.50 [" in out and "-10.00 [-10.00, -10.00]" in out
