@@ -10,7 +10,7 @@ import flax.struct
 import jax
 import optax
 
-from mfjax.configs import Config
+from mfjax.configs import Config, LossConfig, RolloutConfig, TrainConfig
 from mfjax.models import MaskFuser, build_model
 from mfjax.train.optimizer import decay_step, make_optimizer, set_decay_step
 from mfjax.types import SensorInput
@@ -75,24 +75,40 @@ def program_config(config: Config) -> Config:
                                         for section, fields in PROGRAM_FREE_FIELDS.items()})
 
 
+def initialiser_config(config: Config) -> Config:
+  """`program_config(config)` with the train, loss and rollout sections at their defaults.
+
+  The network reads none of them (only camera, lidar and model decide the
+  parameter tree and its initial values; optimizer decides the optimizer
+  state), so configs that differ only there share one initialiser.
+  """
+  return dataclasses.replace(program_config(config), train=TrainConfig(), loss=LossConfig(), rollout=RolloutConfig())
+
+
+@functools.lru_cache(maxsize=8)
+def _model_and_optimizer(config: Config) -> tuple[Any, optax.GradientTransformation]:
+  return build_model(config), make_optimizer(config.optimizer, config.train.steps)
+
+
 @functools.lru_cache(maxsize=4)
-def _initialiser(config: Config) -> tuple[Any, optax.GradientTransformation, Callable, Callable]:
-  model = build_model(config)
-  optimizer = make_optimizer(config.optimizer, config.train.steps)
-  return model, optimizer, jax.jit(lambda inputs, key: init_train_state(model, optimizer, inputs, key)), \
-      jax.jit(optimizer.init)
+def _initialiser(config: Config) -> tuple[Callable, Callable]:
+  model, optimizer = _model_and_optimizer(config)
+  return jax.jit(lambda inputs, key: init_train_state(model, optimizer, inputs, key)), jax.jit(optimizer.init)
 
 
 def config_initialiser(config: Config) -> tuple[Any, optax.GradientTransformation, Callable, Callable]:
   """(model, optimizer, init(inputs, key) -> TrainState, init_optimizer(params)) of a run's config.
 
   The model and optimizer are those of `program_config(config)`, built once
-  per program config in a process, so training runs and `load_run` of
-  configs that differ only in length, logging, seed or warm-up share one trace (and
-  one compile) of the initialiser. The two functions run it jitted and place
-  the decay of `config.train.steps` in the optimizer state they return.
+  per program config in a process (the update is built from them). The two
+  functions run the jitted initialiser of `initialiser_config(config)`,
+  shared in a process by every config with the same camera, lidar, model and
+  optimizer sections (training runs of any length, stage or objective, and
+  `load_run`), and place the decay of `config.train.steps` in the optimizer
+  state they return.
   """
-  model, optimizer, init, init_optimizer = _initialiser(program_config(config))
+  model, optimizer = _model_and_optimizer(program_config(config))
+  init, init_optimizer = _initialiser(initialiser_config(config))
   step = decay_step(config.optimizer, config.train.steps)
 
   def init_state(inputs: SensorInput, key: jax.Array) -> TrainState:

@@ -93,11 +93,11 @@ def test_behaviour_policy_expert_dagger_and_noise():
   """beta 0: exactly the expert; beta 1: the learner's waypoints through the PID; noise stays in the action box."""
   from mfjax.control import ControllerConfig, init_controller, pid_control
   from mfjax.synthetic import random_batch
-  from mfjax.train import create_train_state, make_optimizer
+  from mfjax.train.state import config_initialiser
 
   config = get_config("tiny", overrides=["rollout.dagger_beta=1.0"])
-  model = MaskFuser(config)
-  state = create_train_state(model, make_optimizer(config.optimizer, 4), random_batch(jax.random.key(0), config, 1)[0], 0)
+  model, _, init, _ = config_initialiser(config)  # the initialiser the tests above compiled (same network)
+  state = init(random_batch(jax.random.key(0), config, config.train.batch_size)[0], jax.random.key(0))
   world = DrivingWorld(config)
   loop = world.init_loop(state, data_mesh(1), seed=0)
   env_state = jax.tree.map(lambda x: x[0], loop.env_state)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from mfjax.configs import get_config
-from mfjax.train import make_optimizer, make_update_fn, parallel_update, read_metrics, run_training, synthetic_batch_fn
+from mfjax.train import make_update_fn, parallel_update, read_metrics, run_training, synthetic_batch_fn
 from mfjax.train.parallel import data_mesh, replicate, shard_batch
 
 
@@ -44,15 +44,13 @@ def test_killed_and_resumed_run_ends_where_an_uninterrupted_one_does(config, tmp
 
 def test_the_update_compiles_once():
   """Imitation with masked-input augmentation: three steps, one compilation."""
-  from mfjax.models import MaskFuser
-  from mfjax.train import create_train_state
+  from mfjax.train.state import config_initialiser
 
   config = get_config("tiny", overrides=["train.augment_mask_ratio=0.25"])
-  model = MaskFuser(config)
-  optimizer = make_optimizer(config.optimizer, config.train.steps)
+  model, optimizer, init, _ = config_initialiser(config)  # the tiny network's initialiser, shared with the test above
   batches = synthetic_batch_fn(config)
   mesh = data_mesh(1)
-  state = replicate(create_train_state(model, optimizer, batches(0)[0], 0), mesh)
+  state = replicate(init(batches(0)[0], jax.random.key(0)), mesh)
   step = parallel_update(make_update_fn(model, optimizer, "imitation", axis_name="data"), mesh)
   for i in range(3):
     inputs, labels = batches(i)

@@ -10,6 +10,7 @@ import pytest
 
 from mfjax.configs import OptimizerConfig, get_config
 from mfjax.train import decay_step, learning_rate_schedule, make_optimizer, program_config, set_decay_step
+from mfjax.train.state import initialiser_config
 
 
 def _params():
@@ -69,3 +70,9 @@ def test_program_config_forgets_only_what_no_program_reads():
     other = get_config("tiny", overrides=[override])
     assert program_config(other) != program_config(config), override
   assert dataclasses.asdict(program_config(config))["train"]["steps"] == 1
+  # The initialiser reads only the network and optimizer sections.
+  other_run = get_config("tiny", overrides=["rollout.dagger_beta=1.0", "train.augment_mask_ratio=0.25",
+                                            "loss.waypoints=2.0"])
+  assert initialiser_config(other_run) == initialiser_config(config)
+  for override in ("model.vit_layers=3", "camera.height=64", "optimizer.b1=0.8"):
+    assert initialiser_config(get_config("tiny", overrides=[override])) != initialiser_config(config), override
