@@ -125,8 +125,12 @@ def test_a_user_module_composing_mbt_and_the_masked_vit_jits_and_differentiates(
 
 
 @pytest.mark.slow(seconds=115)
-def test_every_loss_term_falls_when_overfitting_one_batch(tiny_config, tiny_batch, long_run_jit):
-  """Adam on one fixed batch (and one fixed mask): each term ends well below where it started."""
+def test_every_loss_term_falls_when_overfitting_one_batch(tiny_config, tiny_batch):
+  """Adam on one fixed batch (and one fixed mask): each term ends well below where it started.
+
+  100 calls of one jitted step at the tests' -O0: with XLA CPU's LLVM-IR emitters that compiles and runs in about
+  half the time of the 100 steps as one `lax.scan` at -O1 (28 against 52 s, one probe side by side).
+  """
   model = MaskFuser(tiny_config)
   inputs, labels = tiny_batch
   rngs = {"params": jax.random.key(0), "masking": jax.random.key(1)}
@@ -140,11 +144,12 @@ def test_every_loss_term_falls_when_overfitting_one_batch(tiny_config, tiny_batc
     updates, opt_state = optimizer.update(grads, opt_state, params)
     return (optax.apply_updates(params, updates), opt_state), terms
 
-  def train(params):
-    _, terms = jax.lax.scan(step, (params, optimizer.init(params)), None, length=100)
-    return terms
-
-  terms = jax.device_get(long_run_jit(train)(params))  # 100 steps in one program: compiled at -O1
+  step = jax.jit(step)
+  carry, curves = (params, jax.jit(optimizer.init)(params)), []
+  for _ in range(100):
+    carry, terms = step(carry, None)
+    curves.append(terms)
+  terms = jax.tree.map(lambda *steps: np.stack(steps), *jax.device_get(curves))
   assert set(terms) >= {
       "waypoints", "depth", "semantics", "bev", "detection_heatmap", "detection_yaw",
       "detection_regression", "reconstruction_image", "reconstruction_lidar", "total",
