@@ -32,7 +32,9 @@ Rules:
     checksums.
 
 `load_run(run_dir)` gives a run's config and params without building its
-optimizer or loop (for evaluation and `--init_from`).
+optimizer or loop (for evaluation and `--init_from`); it reads only the
+params of the `state` item (orbax's partial restore), so it also loads runs
+whose optimizer state has another tree, which `--resume` refuses.
 """
 
 from __future__ import annotations
