@@ -76,13 +76,13 @@ def program_config(config: Config) -> Config:
 
 
 def initialiser_config(config: Config) -> Config:
-  """`program_config(config)` with the train, loss and rollout sections at their defaults.
+  """`config` with the train, loss and rollout sections at their defaults.
 
   The network reads none of them (only camera, lidar and model decide the
   parameter tree and its initial values; optimizer decides the optimizer
   state), so configs that differ only there share one initialiser.
   """
-  return dataclasses.replace(program_config(config), train=TrainConfig(), loss=LossConfig(), rollout=RolloutConfig())
+  return dataclasses.replace(config, train=TrainConfig(), loss=LossConfig(), rollout=RolloutConfig())
 
 
 @functools.lru_cache(maxsize=8)
