@@ -3,12 +3,12 @@
     python -m experiments.bench_train                  # cpu_2026a and cpu side by side, both stages
     python -m experiments.bench_train --configs cpu --stages imitation --repeats 5
 
-For each stage it compiles, once, the same jitted shard_map iteration that
-`experiments.pretrain` / `experiments.train` run (rollout of
-rollout.num_envs x rollout.frames_per_iteration frames in the driving world,
-replay write, rollout.updates_per_iteration updates) and, separately, the
-rollout alone and the update alone on the same devices. It prints medians of
-`--repeats` timed calls:
+For each stage it compiles, once, the same jitted shard_map programs that
+`experiments.pretrain` / `experiments.train` run for an iteration (rollout of
+rollout.num_envs x rollout.frames_per_iteration frames in the driving world
+and replay write, then rollout.updates_per_iteration times a sampled batch
+and an update) and, separately, the rollout alone and the update alone on
+the same devices. It prints medians of `--repeats` timed calls:
 
   * train samples/s (global batch x updates / iteration time);
   * the update's FLOPs (as XLA counts them) per second, as a fraction of this
@@ -64,8 +64,8 @@ def bench_stage(config, stage: str, repeats: int, peak: float, devices=None) -> 
       lambda: record(state.params, local[0], local[1], jax.random.key(1)), repeats=repeats))
   frames_per_call = rollout.num_envs // mesh.devices.size * rollout.frames_per_iteration
 
-  # The full iteration as the training loop runs it.
-  iteration = world.parallel_iteration(update, mesh, loop)
+  # The full iteration as the training loop runs it: collect, sample, update (the program timed above).
+  iteration = world.loop_programs(step, mesh, loop)
   holder = {"loop": loop}
 
   def call():

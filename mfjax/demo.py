@@ -31,6 +31,7 @@ from mfjax.models import build_model, num_tokens, polar_grids, token_grids
 from mfjax.objective import objective
 from mfjax.synthetic import random_batch
 from mfjax.train.optimizer import make_optimizer
+from mfjax.train.state import config_initialiser, example_inputs
 from mfjax.viz import plot_masking, plot_mbt_geometry
 
 
@@ -45,7 +46,8 @@ def run_model_demo(config: Config, steps: int = 30, batch_size: int = 4, mask_ra
   k_data, k_init, k_mask = jax.random.split(jax.random.key(seed), 3)
   inputs, labels = random_batch(k_data, config, batch_size)
   start = time.perf_counter()
-  params = jax.jit(lambda x: model.init({"params": k_init, "masking": k_mask}, x, mask_ratio, reconstruct))(inputs)
+  _, _, init, _ = config_initialiser(config)  # the initialiser training runs, with the MAE decoder
+  params = init(example_inputs(config), k_init).params
   n_params = sum(x.size for x in jax.tree.leaves(params))
   (ih, iw), (bh, bw) = token_grids(config)
   log(f"MaskFuser '{config.name}': {n_params / 1e6:.2f} M parameters (with the MAE decoder); "

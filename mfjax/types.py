@@ -28,6 +28,14 @@ class SensorInput:
   def batch_size(self) -> int:
     return self.image.shape[0]
 
+  def for_encoder(self, lidar_encoder: str) -> "SensorInput":
+    """The inputs `lidar.encoder` reads: without the raw points unless it is 'pillars' (the rest read `lidar_bev`).
+
+    In-loop frames and synthetic training batches go through it, so an
+    offline and an in-loop update of one config are the same program.
+    """
+    return self if lidar_encoder == "pillars" else self.replace(lidar_points=None, lidar_valid=None)
+
 
 @flax.struct.dataclass
 class Labels:

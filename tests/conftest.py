@@ -70,6 +70,20 @@ def tiny_config():
 
 
 @pytest.fixture(scope="session")
+def tiny_state(tiny_config):
+  """The tiny preset's initial TrainState (params with the MAE decoder, AdamW state), key 0.
+
+  From the initialiser `run_training` runs for the preset (`config_initialiser` on `example_inputs`), so the
+  suite compiles the tiny network's initialiser once per worker and reads it back from the persistent cache
+  after the first: tests that need some tiny parameters take these instead of compiling `model.init` again.
+  """
+  from mfjax.train.state import config_initialiser, example_inputs
+
+  _, _, init, _ = config_initialiser(tiny_config)
+  return init(example_inputs(tiny_config), jax.random.key(0))
+
+
+@pytest.fixture(scope="session")
 def paper_config():
   from mfjax.configs import get_config
 

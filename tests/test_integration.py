@@ -11,7 +11,7 @@ from mfjax.sim import create_env, get_world_config
 
 
 @pytest.mark.slow(seconds=85)
-def test_env_frames_feed_the_model():
+def test_env_frames_feed_the_model(tiny_state):
   config, world = get_config("tiny"), get_world_config("tiny")
   env = LabelsToInfo(create_env(world, batch_size=2, observation_fn=make_observation_fn(SensorConfig(config), world)))
   reset, step = jax.jit(env.reset), jax.jit(env.step)
@@ -20,8 +20,7 @@ def test_env_frames_feed_the_model():
   state = step(state, state.info["expert_action"])
   inputs, labels = to_model_batch(state.obs, state.info, config)
   model = MaskFuser(config)
-  params = jax.jit(model.init)(jax.random.key(1), inputs)
-  predictions, _ = jax.jit(model.apply)(params, inputs)
+  predictions, _ = jax.jit(model.apply)(tiny_state.params, inputs)  # the tiny preset's initial parameters
   assert predictions.waypoints.shape == labels.waypoints.shape == (2, 4, 2)
   assert predictions.depth.shape == labels.depth.shape
   assert float(labels.depth.max()) <= 1.0 and np.all(np.isfinite(np.asarray(inputs.image)))

@@ -12,6 +12,7 @@ from mfjax.layers import MaskedViT, MBTAttention, PositionSegmentEmbedding, stag
 from mfjax.models import MaskFuser, num_tokens
 from mfjax.objective import objective
 from mfjax.synthetic import random_batch, random_sensor_input
+from mfjax.train.state import config_initialiser, example_inputs
 from mfjax.types import SensorInput
 
 
@@ -51,10 +52,10 @@ def tiny_batch(tiny_config):
   return random_batch(jax.random.key(0), tiny_config, 2)
 
 
-def test_driving_mode_is_deterministic_and_needs_no_rng(tiny_config, tiny_batch):
+def test_driving_mode_is_deterministic_and_needs_no_rng(tiny_config, tiny_batch, tiny_state):
   model = MaskFuser(tiny_config)
   inputs, _ = tiny_batch
-  params = jax.jit(model.init)(jax.random.key(0), inputs)
+  params = tiny_state.params
   apply = jax.jit(model.apply)
   a, aux = apply(params, inputs)
   b, _ = apply(params, inputs)
@@ -67,7 +68,8 @@ def test_pillar_encoder_variant(tiny_config):
   config = get_config("tiny", overrides=["lidar.encoder=pillars"])
   inputs = random_sensor_input(jax.random.key(0), config, 2)
   model = MaskFuser(config)
-  params = jax.jit(model.init)(jax.random.key(1), inputs)
+  _, _, init, _ = config_initialiser(config)  # the initialiser training runs (shared through the compile cache)
+  params = init(example_inputs(config), jax.random.key(1)).params
   pred, _ = jax.jit(model.apply)(params, inputs)
   assert np.all(np.isfinite(pred.waypoints))
   assert "pillars" in params["params"]["lidar_encoder"]
@@ -125,7 +127,7 @@ def test_a_user_module_composing_mbt_and_the_masked_vit_jits_and_differentiates(
 
 
 @pytest.mark.slow(seconds=115)
-def test_every_loss_term_falls_when_overfitting_one_batch(tiny_config, tiny_batch):
+def test_every_loss_term_falls_when_overfitting_one_batch(tiny_config, tiny_batch, tiny_state):
   """Adam on one fixed batch (and one fixed mask): each term ends well below where it started.
 
   100 calls of one jitted step at the tests' -O0: with XLA CPU's LLVM-IR emitters that compiles and runs in about
@@ -133,8 +135,7 @@ def test_every_loss_term_falls_when_overfitting_one_batch(tiny_config, tiny_batc
   """
   model = MaskFuser(tiny_config)
   inputs, labels = tiny_batch
-  rngs = {"params": jax.random.key(0), "masking": jax.random.key(1)}
-  params = jax.jit(lambda r: model.init(r, inputs, 0.5, True))(rngs)
+  params = tiny_state.params
   optimizer = optax.adam(3e-3)
   mask_rng = jax.random.key(3)
 

@@ -1,9 +1,10 @@
 """The driving world as in-loop training data: env, sensors, behaviour policy, sharded loop state.
 
-    world = DrivingWorld(config, stage="imitation")     # env + frame + behaviour policy of config.rollout
-    loop = world.init_loop(train_state, mesh, seed)     # envs, buffer, policies sharded over 'data'
-    iteration = world.parallel_iteration(update, mesh)  # jitted shard_map of make_train_iteration
-    loop, metrics = iteration(loop)
+    world = DrivingWorld(config, stage="imitation")          # env + frame + behaviour policy of config.rollout
+    loop = world.init_loop(train_state, mesh, seed)          # envs, buffer, policies sharded over 'data'
+    programs = world.loop_programs(step, mesh, loop)         # step = parallel_update(update, mesh)
+    loop, size = programs.warm(loop)                         # frames into the rings, no update
+    loop, metrics = programs(loop)                           # collect, then sample + update
 
 * Env: `mfjax.sim` in its training towns, `config.rollout.world` preset,
   batched, auto-reset to fresh scenarios (`FreshAutoResetWrapper`). The env
@@ -38,6 +39,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Callable
 from typing import Any
 
 import flax.struct
@@ -53,8 +56,8 @@ from mfjax.sensors.observe import LABEL_PREFIX, episode_key, make_sensor_fn
 from mfjax.sim import create_env, get_world_config
 from mfjax.train.frame_store import compact_frames, expand_frames
 from mfjax.train.parallel import DATA_AXIS
-from mfjax.train.replay import replay_add, replay_init
-from mfjax.train.rollout import LoopState, make_rollout, make_train_iteration
+from mfjax.train.replay import replay_init
+from mfjax.train.rollout import LoopState, make_collect, make_sample
 from mfjax.train.state import TrainState
 
 
@@ -122,9 +125,7 @@ class DrivingWorld:
       obs, labels = jax.vmap(lambda world: self.sensor_fn(world, self.towns))(worlds)
     info = {"expert_waypoints": waypoints, **{LABEL_PREFIX + k: v for k, v in labels.items()}}
     inputs, labels = to_model_batch(obs, info, self.config)
-    if self.config.lidar.encoder != "pillars":  # only the pillar encoder reads raw points: keep them out of the ring
-      inputs = inputs.replace(lidar_points=None, lidar_valid=None)
-    return inputs, labels
+    return inputs.for_encoder(self.config.lidar.encoder), labels  # raw points only for the pillar encoder
 
   def policy_fn(self, params, env_state, frames, state: BehaviourState, rng: jax.Array):
     """Actions [N, 3] (steer, throttle, brake) of the behaviour policy, and its new state."""
@@ -213,33 +214,37 @@ class DrivingWorld:
 
     return wrapped
 
-  def parallel_iteration(self, update, mesh: Mesh, abstract_loop: LoopState):
-    """jit(shard_map(make_train_iteration)): K frames per env, then M updates of the per-device batch."""
+  def loop_programs(self, step: Callable, mesh: Mesh, abstract_loop: LoopState) -> "LoopPrograms":
+    """The in-loop iteration as jitted programs over `mesh`: collect, sample and `step`.
+
+    `step(train_state, inputs, labels) -> (train_state, metrics)` is the
+    data-parallel update on a global batch sharded over 'data'
+    (`parallel_update(make_update_fn(..., axis_name='data'), mesh)`, the
+    same program offline training runs).
+    """
     rollout, train = self.rollout_config, self.config.train
     batch = _split_devices(train.batch_size, mesh.devices.size, "train.batch_size")
-    iteration = make_train_iteration(self.env, self.frame_fn, self.policy_fn, update, rollout.frames_per_iteration,
-                                     rollout.updates_per_iteration, batch, rollout.action_repeat, axis_name=DATA_AXIS,
-                                     store=compact_frames, load=expand_frames)
-    return self._jit_loop_fn(iteration, "train_iteration", mesh, abstract_loop)
+    collect = make_collect(self.env, self.frame_fn, self.policy_fn, rollout.frames_per_iteration,
+                           rollout.action_repeat, axis_name=DATA_AXIS, store=compact_frames)
+    sample = make_sample(batch, axis_name=DATA_AXIS, load=expand_frames)
+    specs = self.loop_specs(abstract_loop)
 
-  def parallel_warmup(self, mesh: Mesh, abstract_loop: LoopState):
-    """jit(shard_map(...)): records one iteration's frames into the buffers, no update."""
-    rollout = make_rollout(self.env, self.frame_fn, self.policy_fn, self.rollout_config.frames_per_iteration,
-                           self.rollout_config.action_repeat)
+    def sample_local(buffer, rng):
+      return sample(jax.tree.map(lambda x: x[0], buffer), rng)
 
-    def warm(loop: LoopState):
-      rng = jax.random.wrap_key_data(loop.rng)
-      rng, key = jax.random.split(rng)
-      key = jax.random.fold_in(key, jax.lax.axis_index(DATA_AXIS))
-      env_state, policy, frames, _ = rollout(loop.train.params, loop.env_state, loop.policy_state, key)
-      buffer = replay_add(loop.buffer, compact_frames(frames))
-      loop = loop.replace(env_state=env_state, policy_state=policy, buffer=buffer, rng=jax.random.key_data(rng))
-      return loop, jax.lax.psum(buffer.size, DATA_AXIS)
-
-    return self._jit_loop_fn(warm, "warmup_iteration", mesh, abstract_loop)
+    mapped = jax.shard_map(sample_local, mesh=mesh, in_specs=(specs.buffer, P()), out_specs=(P(DATA_AXIS), P()),
+                           check_vma=False)
+    named = lambda buffer, rng: mapped(buffer, rng)  # noqa: E731
+    named.__name__ = named.__qualname__ = "sample_iteration_batch"  # what jax.log_compiles reports
+    shardings = self.loop_shardings(abstract_loop, mesh)
+    replicated = NamedSharding(mesh, P())
+    sampler = jax.jit(named, in_shardings=(shardings.buffer, replicated),
+                      out_shardings=(NamedSharding(mesh, P(DATA_AXIS)), replicated))
+    return LoopPrograms(collect=self._jit_loop_fn(collect, "collect_frames", mesh, abstract_loop), sample=sampler,
+                        step=step, updates_per_iteration=rollout.updates_per_iteration)
 
   def _jit_loop_fn(self, fn, name: str, mesh: Mesh, abstract_loop: LoopState):
-    """jit(shard_map(fn)) for fn(local loop) -> (loop, replicated out), compiled once per run.
+    """jit(shard_map(fn)) for fn(local loop) -> (loop, replicated out), donating the loop; compiled once per run.
 
     The shardings are pinned on both sides: left to itself, jit returns some
     [devices]-axis leaves with an equivalent but different sharding (P() for
@@ -252,3 +257,41 @@ class DrivingWorld:
     shardings = self.loop_shardings(abstract_loop, mesh)
     return jax.jit(named, in_shardings=(shardings,), out_shardings=(shardings, NamedSharding(mesh, P())),
                    donate_argnums=0)
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopPrograms:
+  """One in-loop training iteration as three jitted programs (`DrivingWorld.loop_programs`).
+
+  `programs(loop) -> (loop, metrics)` collects K frames per env into the
+  replay rings, then M times samples a global batch and updates; metrics
+  are the update's (means over the M updates) plus the collect stats
+  'buffer_size' (frames, summed over devices) and 'reward'.
+  `programs.warm(loop) -> (loop, buffer_size)` only collects. Split rather
+  than fused, the rollout compiles once for the warm-up and the iteration,
+  and the update is offline training's program: computed key for key like
+  `mfjax.train.rollout.make_train_iteration`.
+  """
+
+  collect: Callable  # loop -> (loop, {'buffer_size', 'reward'}), the loop donated
+  sample: Callable  # (buffer, rng) -> ((inputs, labels) [global batch, ...] sharded over 'data', rng)
+  step: Callable  # (train_state, inputs, labels) -> (train_state, metrics)
+  updates_per_iteration: int  # M
+
+  def warm(self, loop: LoopState) -> tuple[LoopState, jax.Array]:
+    loop, stats = self.collect(loop)
+    return loop, stats["buffer_size"]
+
+  def __call__(self, loop: LoopState) -> tuple[LoopState, dict]:
+    loop, stats = self.collect(loop)
+    train, rng, history = loop.train, loop.rng, []
+    for _ in range(self.updates_per_iteration):
+      (inputs, labels), rng = self.sample(loop.buffer, rng)
+      train, metrics = self.step(train, inputs, labels)
+      history.append(metrics)
+    metrics = history[0] if len(history) == 1 else jax.tree.map(lambda *v: jnp.mean(jnp.stack(v)), *history)
+    return loop.replace(train=train, rng=rng), {**metrics, **stats}
+
+  def cache_sizes(self) -> dict:
+    """Compiled executables per program ({'collect': 1, 'sample': 1, 'step': 1} after any number of calls)."""
+    return {name: getattr(self, name)._cache_size() for name in ("collect", "sample", "step")}

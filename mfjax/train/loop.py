@@ -3,11 +3,12 @@
 `run_training(config, stage, run_dir)` trains `config.train.steps` gradient
 steps of `stage` ('pretrain' or 'imitation'). The data comes from one of:
 
-  * the driving world, in the loop (default, `batch_fn=None`): every call of
-    the compiled iteration records `rollout.frames_per_iteration` frames from
-    each of `rollout.num_envs` envs into the replay ring and takes
-    `rollout.updates_per_iteration` gradient steps (mfjax.train.driving);
-    the ring is first filled with `rollout.warmup_frames` frames;
+  * the driving world, in the loop (default, `batch_fn=None`): every
+    iteration records `rollout.frames_per_iteration` frames from each of
+    `rollout.num_envs` envs into the replay ring and takes
+    `rollout.updates_per_iteration` gradient steps on batches sampled from
+    it (mfjax.train.driving); the ring is first filled with
+    `rollout.warmup_frames` frames;
   * `batch_fn(step) -> (SensorInput, Labels | None)`, the global batch of a
     step (offline shards, synthetic data); it must depend only on the step so
     that a resumed run sees the same data as an uninterrupted one.
@@ -21,11 +22,12 @@ the latest one (in-loop runs also restore the envs, replay ring and rollout
 rng, so the resumed run ends where an uninterrupted one would);
 `init_from` starts from another run's parameters (pretraining -> imitation).
 
-In one process, runs of an equal (program config, stage, mesh) share their
-model, optimizer and jitted programs (`_programs`): a resumed or repeated run,
-or one that differs only in its length, logging, checkpoints, seed or warm-up
-(`mfjax.train.state.program_config`), traces and compiles nothing that an
-earlier one already did.
+In one process, runs of an equal (program config, stage, mesh, mode) share
+their model, optimizer and jitted programs (`_programs`): a resumed or
+repeated run, or one that differs only in its length, logging, checkpoints,
+seed or warm-up (`mfjax.train.state.program_config`), traces and compiles
+nothing that an earlier one already did. In-loop and offline runs of a
+config share the update program.
 
 The loop stops early, and raises, on a non-finite loss, gradient or update
 (NonFiniteError; the state is not saved, the last finite checkpoint is
@@ -48,7 +50,7 @@ from mfjax.configs import Config, ConfigError, TrainConfig
 from mfjax.train.checkpoint import Checkpointer, check_init_from, restore_params
 from mfjax.train.metrics import MetricsWriter
 from mfjax.train.parallel import check_divisible, data_mesh, parallel_update, replicate, shard_batch
-from mfjax.train.state import TrainState, config_initialiser, program_config
+from mfjax.train.state import TrainState, config_initialiser, example_inputs, program_config
 from mfjax.train.stops import NonFiniteError, StopSignals, TrainingInterrupted, first_non_finite
 from mfjax.train.step import Stage, make_update_fn
 from mfjax.types import Labels, SensorInput
@@ -64,11 +66,8 @@ class _BatchSource:
 
   def __init__(self, state, programs: "_Programs", mesh, mode, batch_fn: BatchFn):
     self.state, self.mesh, self.mode, self.batch_fn = state, mesh, mode, batch_fn
-    if programs.step_fn is None:
-      programs.step_fn = parallel_update(programs.update, mesh, mode)
-    self.step_fn = programs.step_fn
-    if mode == "shard_map":
-      self.state = replicate(state, mesh)
+    self.step_fn = programs.step(mesh, mode)
+    self.state = replicate(state, mesh)  # as the step returns it (pmap too), so its second call compiles nothing
 
     self.step = int(state.step)
 
@@ -102,10 +101,9 @@ class _RolloutSource:
       programs.world = DrivingWorld(programs.config, stage=stage)  # the stage's behaviour and augmentation
     self.world = programs.world
     self.loop = self.world.init_loop(replicate(state, mesh), mesh, config.train.seed)
-    if programs.iteration is None:  # their shardings are pinned to the loop's structure, the same for every run
-      programs.iteration = self.world.parallel_iteration(programs.update, mesh, self.loop)
-      programs.warm = self.world.parallel_warmup(mesh, self.loop)
-    self.iteration, self.warm = programs.iteration, programs.warm
+    if programs.loop is None:  # their shardings are pinned to the loop's structure, the same for every run
+      programs.loop = self.world.loop_programs(programs.step(mesh, "shard_map"), mesh, self.loop)
+    self.programs = programs.loop
     self.steps_per_call = rollout.updates_per_iteration
     self.frames_per_call = rollout.num_envs * rollout.frames_per_iteration
     self.warmup_frames = min(rollout.warmup_frames, rollout.replay_capacity)
@@ -124,11 +122,11 @@ class _RolloutSource:
   def warmup(self) -> None:
     frames = 0
     while frames < self.warmup_frames:
-      self.loop, size = self.warm(self.loop)
+      self.loop, size = self.programs.warm(self.loop)
       frames = int(size)
 
   def advance(self) -> dict:
-    self.loop, metrics = self.iteration(self.loop)
+    self.loop, metrics = self.programs(self.loop)
     return metrics
 
   def save(self, checkpointer: Checkpointer, step: int) -> None:
@@ -136,31 +134,35 @@ class _RolloutSource:
 
 
 class _Programs:
-  """A run's model, optimizer and jitted programs, built once per (program config, stage, mesh) in a process.
+  """A run's model, optimizer and jitted programs, built once per (program config, stage, mesh, mode) in a process.
 
   The jitted functions are built on first use (the in-loop ones need the
   first run's loop for their shardings) and kept, so a second `run_training`
   of an equal program config in the same process (a resumed run, `init_from`
-  runs, a run of another length, tests) reuses their traces and compiled
-  executables instead of tracing, lowering and compiling everything again.
-  The initialiser is shared by both stages of a config and with `load_run`
-  (`config_initialiser`).
+  runs, a run of another length, offline and in-loop runs, tests) reuses
+  their traces and compiled executables instead of tracing, lowering and
+  compiling everything again. The initialiser is shared by both stages of a
+  config and with `load_run` (`config_initialiser`).
   """
 
   def __init__(self, config: Config, stage: Stage):
     self.config = config  # program_config(the first run's config)
     self.model, self.optimizer, _, _ = config_initialiser(config)
     self.update = make_update_fn(self.model, self.optimizer, stage, axis_name="data")
-    self.step_fn: Optional[Callable] = None  # offline: parallel_update(update)
-    self.example: Optional[SensorInput] = None  # in the loop: a batch of synthetic inputs for init
-    self.world: Any = None  # in the loop: DrivingWorld and its two programs
-    self.iteration: Optional[Callable] = None
-    self.warm: Optional[Callable] = None
+    self.step_fn: Optional[Callable] = None  # parallel_update(update), offline and in the loop
+    self.world: Any = None  # in the loop: DrivingWorld and its programs (collect, sample, step)
+    self.loop: Any = None  # mfjax.train.driving.LoopPrograms
+
+  def step(self, mesh: Any, mode: str) -> Callable:
+    """The jitted data-parallel update (state, inputs, labels) -> (state, metrics) (`parallel_update`)."""
+    if self.step_fn is None:
+      self.step_fn = parallel_update(self.update, mesh, mode)
+    return self.step_fn
 
 
 @functools.lru_cache(maxsize=4)
-def _programs(config: Config, stage: Stage, mesh: Any, mode: str, in_loop: bool) -> _Programs:
-  del mesh, mode, in_loop  # part of the key: the programs built for them differ
+def _programs(config: Config, stage: Stage, mesh: Any, mode: str) -> _Programs:
+  del mesh, mode  # part of the key: the programs built for them differ
   return _Programs(config, stage)
 
 
@@ -215,14 +217,10 @@ def run_training(
     check_init_from(init_from, config)  # names differing config fields before anything is compiled
   checkpointer = Checkpointer(run_dir, config, resume=resume, stage=stage)  # the lock, held until the end
   try:
-    programs = _programs(program_config(config), stage, mesh, mode, in_loop)
+    programs = _programs(program_config(config), stage, mesh, mode)
     _, _, init, reinit_optimizer = config_initialiser(config)  # the same program, this run's decay step
     if in_loop:
-      from mfjax.synthetic import random_batch
-
-      if programs.example is None:  # an input batch for init: only its shapes matter
-        programs.example = jax.jit(lambda key: random_batch(key, config, train.batch_size)[0])(jax.random.key(0))
-      example = programs.example
+      example = example_inputs(config)  # an input batch for init: only its shapes matter
     else:
       example, _ = batch_fn(0)
       if example.batch_size != train.batch_size:
@@ -303,8 +301,15 @@ def train_loop(source: Any, checkpointer: Checkpointer, writer: MetricsWriter, t
 
 @functools.lru_cache(maxsize=8)
 def synthetic_batch_fn(config: Config, seed: int = 0) -> BatchFn:
-  """Synthetic frames (mfjax.synthetic) as a function of the step, for tests and benchmarks (one jit per config)."""
+  """Synthetic frames (mfjax.synthetic) as a function of the step, for tests and benchmarks (one jit per config).
+
+  Like the in-loop frames, they carry raw LiDAR points only for `lidar.encoder='pillars'`.
+  """
   from mfjax.synthetic import random_batch
 
-  make = jax.jit(lambda step: random_batch(jax.random.fold_in(jax.random.key(seed), step), config, config.train.batch_size))
+  def make(step):
+    inputs, labels = random_batch(jax.random.fold_in(jax.random.key(seed), step), config, config.train.batch_size)
+    return inputs.for_encoder(config.lidar.encoder), labels
+
+  make = jax.jit(make)
   return lambda step: make(step)

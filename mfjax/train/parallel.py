@@ -74,7 +74,10 @@ def parallel_update(
   """Wraps `update(state, inputs, labels, sample_ids)` (written for axis 'data') for a device mesh.
 
   Returns `step(state, inputs, labels) -> (state, metrics)` taking global
-  arrays: the state replicated, the batch with the global batch leading.
+  arrays: the state replicated (`replicate(state, mesh)`; in 'pmap' mode a
+  state on one device compiles the step a second time on the next call,
+  when the state comes back replicated), the batch with the global batch
+  leading.
   The sample ids (global positions in the batch) are generated inside.
 
   'shard_map' jits `jax.shard_map` over the mesh; 'pmap' reshapes the batch

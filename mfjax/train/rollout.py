@@ -1,15 +1,20 @@
-"""Rollouts inside the jitted training loop.
+"""Rollouts inside the jitted training loop: collect frames into the replay ring, sample, update.
 
-One call of the function made by `make_train_iteration`:
+One training iteration is three pure functions of the loop state:
 
-  1. records K frames from each of N batched envs: a `lax.scan` whose body
-     renders the frame (sensors and labels), lets the behaviour policy pick
-     the action and steps the env `action_repeat` times with it;
-  2. writes the N * K frames into the device-resident replay buffer;
-  3. runs M gradient steps on minibatches sampled from the buffer.
+  1. `make_collect`: records K frames from each of N batched envs (a
+     `lax.scan` whose body renders the frame, lets the behaviour policy pick
+     the action and steps the env `action_repeat` times with it) and writes
+     the N * K frames into the device-resident replay ring;
+  2. `make_sample`: draws a minibatch from the ring;
+  3. the update (`mfjax.train.step.make_update_fn`) on that minibatch, M times.
 
-It is compiled once and called from a thin Python loop. The pieces are
-plain functions, so any brax-style *batched* env (leaves [N, ...]) plugs in:
+`make_train_iteration` composes them into one function (one program when
+jitted). The in-loop training of `mfjax.train.driving` compiles them as
+three programs instead: the collect program is also the warm-up, and the
+update is the same program as offline training's, so a run compiles the
+rollout and the model step once each. The pieces take plain functions, so
+any brax-style *batched* env (leaves [N, ...]) plugs in:
 
   frame_fn(env_state)                                    -> frames, leaves [N, ...]
   policy_fn(params, env_state, frames, policy_state, rng) -> (actions [N, A], policy_state)
@@ -19,8 +24,9 @@ plain functions, so any brax-style *batched* env (leaves [N, ...]) plugs in:
 (inputs, labels) pair the update takes, so frames are `(SensorInput, Labels)`.
 
 Under data parallelism (`axis_name`), every device steps its own N envs,
-keeps its own buffer and policy state, and the update pmean-reduces the
-gradients over the axis (see `mfjax.train.driving.parallel_iteration`).
+keeps its own buffer and policy state and samples its own share of the
+batch, and the update pmean-reduces the gradients over the axis (see
+`mfjax.train.driving.DrivingWorld.loop_programs`).
 """
 
 from __future__ import annotations
@@ -79,6 +85,52 @@ def make_rollout(
   return rollout
 
 
+def make_collect(
+    env: Any, frame_fn: FrameFn, policy_fn: PolicyFn, frames_per_iteration: int, action_repeat: int = 1,
+    axis_name: Optional[str] = None, store: Callable[[Any], Any] = lambda frames: frames,
+) -> Callable[[LoopState], tuple[LoopState, dict]]:
+  """Returns collect(loop) -> (loop, stats): K frames of every env into the ring (as `store(frames)`).
+
+  The behaviour policy sees `loop.train.params`. Stats: 'buffer_size'
+  (frames held, summed over `axis_name`'s devices) and 'reward' (the mean
+  per frame), float32 scalars. Uses one key of `loop.rng` (folded with the
+  device index under `axis_name`).
+  """
+  rollout = make_rollout(env, frame_fn, policy_fn, frames_per_iteration, action_repeat)
+
+  def collect(loop: LoopState) -> tuple[LoopState, dict]:
+    rng, key = jax.random.split(jax.random.wrap_key_data(loop.rng))
+    if axis_name is not None:
+      key = jax.random.fold_in(key, jax.lax.axis_index(axis_name))
+    env_state, policy_state, frames, rewards = rollout(loop.train.params, loop.env_state, loop.policy_state, key)
+    buffer = replay_add(loop.buffer, store(frames))
+    size, reward = buffer.size.astype(jnp.float32), jnp.mean(rewards)
+    if axis_name is not None:
+      size, reward = jax.lax.psum(size, axis_name), jax.lax.pmean(reward, axis_name)
+    loop = loop.replace(env_state=env_state, policy_state=policy_state, buffer=buffer, rng=jax.random.key_data(rng))
+    return loop, {"buffer_size": size, "reward": reward}
+
+  return collect
+
+
+def make_sample(
+    batch_size: int, axis_name: Optional[str] = None, load: Callable[[Any], Any] = lambda stored: stored,
+) -> Callable[[ReplayBuffer, jax.Array], tuple[Any, jax.Array]]:
+  """Returns sample(buffer, rng) -> (load(batch), rng): `batch_size` frames (per device) drawn from the ring.
+
+  `rng` is the loop's raw key [2] uint32; the new one comes back. Under
+  `axis_name` each device draws its own rows with its own key.
+  """
+
+  def sample(buffer: ReplayBuffer, rng: jax.Array) -> tuple[Any, jax.Array]:
+    rng, key = jax.random.split(jax.random.wrap_key_data(rng))
+    if axis_name is not None:
+      key = jax.random.fold_in(key, jax.lax.axis_index(axis_name))
+    return load(replay_sample(buffer, key, batch_size)), jax.random.key_data(rng)
+
+  return sample
+
+
 def make_train_iteration(
     env: Any,
     frame_fn: FrameFn,
@@ -92,43 +144,33 @@ def make_train_iteration(
     store: Callable[[Any], Any] = lambda frames: frames,
     load: Callable[[Any], Any] = lambda stored: stored,
 ) -> Callable[[LoopState], tuple[LoopState, dict]]:
-  """Returns iteration(loop_state) -> (loop_state, metrics); see the module docstring.
+  """Returns iteration(loop_state) -> (loop_state, metrics): collect, then M times sample and update.
 
   `batch_size` is the per-device batch. Metrics are the means over the M
-  updates, plus 'buffer_size' (frames, summed over devices) and the rollout's
-  mean 'reward' per frame. The ring holds `store(frames)` and the update
-  reads `load(sample)` (e.g. `mfjax.train.frame_store`'s compact dtypes).
+  updates plus the collect stats ('buffer_size', 'reward'). The ring holds
+  `store(frames)` and the update reads `load(sample)` (e.g.
+  `mfjax.train.frame_store`'s compact dtypes). The same computation, key
+  for key, as `mfjax.train.driving`'s three programs.
   """
-  rollout = make_rollout(env, frame_fn, policy_fn, frames_per_iteration, action_repeat)
+  collect = make_collect(env, frame_fn, policy_fn, frames_per_iteration, action_repeat, axis_name, store)
+  sample = make_sample(batch_size, axis_name, load)
 
   def iteration(loop: LoopState) -> tuple[LoopState, dict]:
-    rng = jax.random.wrap_key_data(loop.rng)
-    rng, rollout_key, sample_key = jax.random.split(rng, 3)
-    if axis_name is not None:
-      device = jax.lax.axis_index(axis_name)
-      rollout_key, sample_key = jax.random.fold_in(rollout_key, device), jax.random.fold_in(sample_key, device)
-    env_state, policy_state, frames, rewards = rollout(loop.train.params, loop.env_state, loop.policy_state, rollout_key)
-    buffer = replay_add(loop.buffer, store(frames))
-
+    loop, stats = collect(loop)
     offset = 0 if axis_name is None else jax.lax.axis_index(axis_name) * batch_size
+    ids = offset + jnp.arange(batch_size, dtype=jnp.int32)  # global sample ids (mask noise)
 
-    def grad_step(train_state, key):
-      inputs, labels = load(replay_sample(buffer, key, batch_size))
-      ids = offset + jnp.arange(batch_size, dtype=jnp.int32)  # global sample ids (mask noise)
-      return update(train_state, inputs, labels, ids)
+    def grad_step(carry, _):
+      train_state, rng = carry
+      (inputs, labels), rng = sample(loop.buffer, rng)
+      train_state, metrics = update(train_state, inputs, labels, ids)
+      return (train_state, rng), metrics
 
-    keys = jax.random.split(sample_key, updates_per_iteration)
     if updates_per_iteration == 1:  # no loop: XLA CPU runs a model step inside a while loop several times slower
-      train_state, metrics = grad_step(loop.train, keys[0])
+      (train_state, rng), metrics = grad_step((loop.train, loop.rng), None)
     else:
-      train_state, metrics = jax.lax.scan(grad_step, loop.train, keys)
+      (train_state, rng), metrics = jax.lax.scan(grad_step, (loop.train, loop.rng), None, length=updates_per_iteration)
       metrics = jax.tree.map(jnp.mean, metrics)
-    extra = {"buffer_size": buffer.size.astype(jnp.float32), "reward": jnp.mean(rewards)}
-    if axis_name is not None:
-      extra = {"buffer_size": jax.lax.psum(extra["buffer_size"], axis_name),
-               "reward": jax.lax.pmean(extra["reward"], axis_name)}
-    new_loop = LoopState(train=train_state, env_state=env_state, buffer=buffer, policy_state=policy_state,
-                         rng=jax.random.key_data(rng))
-    return new_loop, {**metrics, **extra}
+    return loop.replace(train=train_state, rng=rng), {**metrics, **stats}
 
   return iteration

@@ -96,6 +96,22 @@ def _initialiser(config: Config) -> tuple[Callable, Callable]:
   return jax.jit(lambda inputs, key: init_train_state(model, optimizer, inputs, key)), jax.jit(optimizer.init)
 
 
+@functools.lru_cache(maxsize=8)
+def _example_inputs(config: Config, batch_size: int) -> SensorInput:
+  from mfjax.synthetic import random_batch
+
+  return jax.jit(lambda key: random_batch(key, config, batch_size)[0])(jax.random.key(0))
+
+
+def example_inputs(config: Config) -> SensorInput:
+  """A synthetic input batch of `train.batch_size` frames for the initialiser (only its shapes matter).
+
+  One per camera, lidar and model sections and batch size in a process, so
+  every caller of `config_initialiser(config)` runs the same program on it.
+  """
+  return _example_inputs(initialiser_config(config), config.train.batch_size)
+
+
 def config_initialiser(config: Config) -> tuple[Any, optax.GradientTransformation, Callable, Callable]:
   """(model, optimizer, init(inputs, key) -> TrainState, init_optimizer(params)) of a run's config.
 

@@ -9,10 +9,8 @@ from mfjax.configs import get_config
 from mfjax.eval import SMOKE, ExpertAgent, ModelAgent, model_agent
 from mfjax.eval.closed_loop import episodes, get_loop, initial_carry
 from mfjax.eval.sensing import damage_patches
-from mfjax.models import MaskFuser
 from mfjax.sensors.damage import mask_patches
 from mfjax.sim import get_world_config
-from mfjax.synthetic import random_batch
 
 WORLD = get_world_config("tiny")
 
@@ -37,11 +35,8 @@ def test_agents_hash_without_params():
 
 
 @pytest.fixture(scope="module")
-def tiny_model():
-  config = get_config("tiny")
-  inputs, _ = random_batch(jax.random.key(0), config, batch_size=1)
-  params = jax.jit(MaskFuser(config).init)({"params": jax.random.key(1), "masking": jax.random.key(2)}, inputs)
-  return config, params
+def tiny_model(tiny_state):
+  return get_config("tiny"), tiny_state.params
 
 
 @pytest.mark.slow

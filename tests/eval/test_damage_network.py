@@ -15,21 +15,23 @@ from mfjax.models import build_model, num_tokens
 from mfjax.models.lidar_encoder import bev_histogram
 from mfjax.sensors.damage import keep_from_noise
 from mfjax.synthetic import random_batch
+from mfjax.train.state import config_initialiser, example_inputs
 
 RATIO = 0.5
 BATCH_FN = jax.jit(random_batch, static_argnums=(1, 2))  # eager ops would each compile on their own
 
 
-def _init(config, inputs):
-  rngs = {"params": jax.random.key(1), "masking": jax.random.key(2)}
-  return jax.jit(build_model(config).init)(rngs, inputs)
+def _init(config):
+  """Initial parameters of `config`'s network from the initialiser training runs (shared through the compile cache)."""
+  _, _, init, _ = config_initialiser(config)
+  return init(example_inputs(config), jax.random.key(1)).params
 
 
 @pytest.fixture(scope="module")
-def token_model():
+def token_model(tiny_state):
   config = get_config("tiny")
   inputs, _ = BATCH_FN(jax.random.key(0), config, 2)
-  return config, inputs, _init(config, inputs)
+  return config, inputs, tiny_state.params
 
 
 def test_test_time_token_masking_is_mae_masking_and_its_attention_is_sown(token_model, tmp_path):
@@ -86,7 +88,7 @@ def test_pillar_encoder_sees_lidar_damage():
   inputs = inputs.replace(lidar_points=jnp.asarray(points))
   inputs = inputs.replace(lidar_bev=jax.jit(bev_histogram, static_argnums=2)(inputs.lidar_points, inputs.lidar_valid,
                                                                             config.lidar))
-  params = _init(config, inputs)
+  params = _init(config)
 
   @jax.jit
   def four(inputs, keys):

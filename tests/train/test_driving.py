@@ -58,15 +58,15 @@ def test_pretrain_then_train_through_the_entry_points(tmp_path):
 def test_in_loop_run_killed_and_resumed_ends_where_an_uninterrupted_one_does(tmp_path):
   """Resume restores the envs, the replay ring and the rollout rng, so later frames and updates match.
 
-  All runs of one config in a process (here three, and any earlier test's) share one compiled warm-up and one
-  compiled iteration: run_training keeps its programs.
+  All runs of one config in a process (here three, and any earlier test's) share one compiled program each for
+  collecting frames (warm-up and iterations), sampling and updating: run_training keeps its programs.
   """
   config = get_config("tiny")
   full = run_training(config, "imitation", str(tmp_path / "full"), progress=False)
   run_training(config, "imitation", str(tmp_path / "split"), stop_at=2, progress=False)
   resumed = run_training(config, "imitation", str(tmp_path / "split"), resume=True, progress=False)
-  programs = _programs(program_config(config), "imitation", data_mesh(1), "shard_map", True)
-  assert programs.warm._cache_size() == 1 and programs.iteration._cache_size() == 1
+  programs = _programs(program_config(config), "imitation", data_mesh(1), "shard_map")
+  assert programs.loop.cache_sizes() == {"collect": 1, "sample": 1, "step": 1}
   assert int(resumed.step) == int(full.step) == 4
   assert _max_diff(resumed.params, full.params) == 0.0
   full_rows = read_metrics(str(tmp_path / "full" / "metrics.jsonl"))
@@ -189,8 +189,8 @@ def test_reconstruction_and_held_out_waypoint_losses_fall(tmp_path):
 
   run_training(config, "imitation", str(tmp_path / "imi"), init_from=str(tmp_path / "pre"), progress=False)
   for stage in ("pretrain", "imitation"):  # one compile of each program, whichever runs of the file came first
-    programs = _programs(program_config(config), stage, data_mesh(1), "shard_map", True)
-    assert programs.warm._cache_size() == 1 and programs.iteration._cache_size() == 1, stage
+    programs = _programs(program_config(config), stage, data_mesh(1), "shard_map")
+    assert programs.loop.cache_sizes() == {"collect": 1, "sample": 1, "step": 1}, stage
   inputs, labels = _held_out_frames(config)
   model = MaskFuser(config)
   l1 = jax.jit(lambda p: jnp.mean(jnp.abs(model.apply(p, inputs)[0].waypoints - labels.waypoints)))

@@ -44,3 +44,5 @@ def test_in_loop_training_shards_envs_and_replay_over_two_devices(two_devices):
   assert out["buffer_size"] == [6, 6] and out["buffer_size_metric"] == 12.0
   assert out["envs_differ"] and out["params_replicated"]
   assert all(np.isfinite(out["losses"]))
+  # The update is the 2-device shard_map program of the test above: 3 iterations, one compile of each program.
+  assert out["cache_sizes"] == {"collect": 1, "sample": 1, "step": 1}

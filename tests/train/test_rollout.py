@@ -8,10 +8,10 @@ from brax.envs.base import Env, State
 from brax.envs.wrappers.training import VmapWrapper
 
 from mfjax.configs import get_config
-from mfjax.models import MaskFuser
 from mfjax.synthetic import random_batch
-from mfjax.train import create_train_state, make_optimizer, make_update_fn
+from mfjax.train import decay_step, make_update_fn, set_decay_step
 from mfjax.train.replay import replay_init
+from mfjax.train.state import TrainState, config_initialiser
 from mfjax.train.rollout import LoopState, make_rollout, make_train_iteration
 
 
@@ -39,13 +39,14 @@ class PointEnv(Env):
     return "none"
 
 
-@pytest.mark.slow(seconds=100)
-def test_rollouts_fill_the_buffer_compile_once_and_the_waypoint_loss_falls(long_run_jit):
+@pytest.mark.slow(seconds=50)
+def test_rollouts_fill_the_buffer_compile_once_and_the_waypoint_loss_falls(tiny_state):
+  """48 iterations of 3 frames x 4 envs and one update of the tiny model, one jitted program at the tests' -O0."""
   config = get_config("tiny")
-  model = MaskFuser(config)
+  model, optimizer, _, _ = config_initialiser(config)  # tiny_state's network and optimizer
   env = VmapWrapper(PointEnv())  # batched: reset takes keys [N, 2]
   template_inputs, template_labels = random_batch(jax.random.key(0), config, 1)
-  template = jax.tree.map(lambda x: x[0], (template_inputs, template_labels))
+  template = jax.tree.map(lambda x: x[0], (template_inputs.for_encoder(config.lidar.encoder), template_labels))
 
   def frame_one(obs):
     inputs, labels = template
@@ -61,28 +62,62 @@ def test_rollouts_fill_the_buffer_compile_once_and_the_waypoint_loss_falls(long_
     noise = jax.random.normal(rng, state.pipeline_state.shape)
     return noise - state.pipeline_state, policy_state + 1  # an "expert" with action noise; counts its calls
 
-  optimizer = make_optimizer(config.optimizer, 1000)
   update = make_update_fn(model, optimizer, "imitation")
-  num_envs, rollout_steps, capacity = 4, 3, 20
-  # 4 updates per call, 12 calls: compiled at -O1 (tests/conftest.py)
-  iteration = long_run_jit(make_train_iteration(env, frame_fn, policy_fn, update, rollout_steps, 4, batch_size=4))
+  num_envs, rollout_steps, capacity, calls = 4, 3, 20, 48
+  iteration = jax.jit(make_train_iteration(env, frame_fn, policy_fn, update, rollout_steps, 1, batch_size=4))
+  train = tiny_state.replace(opt_state=set_decay_step(tiny_state.opt_state, decay_step(config.optimizer, 1000)))
   loop = LoopState(
-      train=create_train_state(model, optimizer, template_inputs, 0),
+      train=train,
       env_state=env.reset(jax.random.split(jax.random.key(1), num_envs)),
       buffer=replay_init(template, capacity),
       policy_state=jnp.zeros((num_envs,), jnp.int32),
       rng=jax.random.key_data(jax.random.key(2)),
   )
   sizes, losses = [], []
-  for _ in range(12):
+  for _ in range(calls):
     loop, metrics = iteration(loop)
     sizes.append(int(metrics["buffer_size"]))
     losses.append(float(metrics["waypoints"]))
   assert iteration._cache_size() == 1
   assert sizes[:2] == [12, 20] and sizes[-1] == capacity  # K * N frames per iteration, then the ring is full
-  assert int(loop.train.step) == 12 * 4
-  np.testing.assert_array_equal(loop.policy_state, np.full(num_envs, 12 * rollout_steps))  # carried, once per frame
-  assert np.mean(losses[-3:]) < 0.5 * np.mean(losses[:3]), losses
+  assert int(loop.train.step) == calls
+  np.testing.assert_array_equal(loop.policy_state, np.full(num_envs, calls * rollout_steps))  # carried, once per frame
+  assert np.mean(losses[-12:]) < 0.5 * np.mean(losses[:12]), losses  # the last 12 updates against the first 12
+
+
+def test_m_updates_per_iteration_sample_the_ring_and_average_their_metrics():
+  """With M > 1 the updates run in a scan: M steps per call, each on its own sample, metrics averaged over them."""
+  env = VmapWrapper(PointEnv())
+  num_envs, capacity, batch, m = 4, 8, 3, 5
+
+  def frame_fn(state):
+    return state.pipeline_state  # [N, 2]
+
+  def policy_fn(params, state, frames, policy_state, rng):
+    del params, frames, rng
+    return jnp.ones_like(state.pipeline_state), policy_state
+
+  def update(state, frames, labels, ids):  # records each call's sampled frames in params; reports their sum, the ids
+    del labels
+    total = jnp.sum(frames)
+    state = state.replace(params=state.params.at[state.step].set(total), step=state.step + 1)
+    return state, {"frame_sum": total, "ids": jnp.sum(ids).astype(jnp.float32)}
+
+  iteration = jax.jit(make_train_iteration(env, frame_fn, policy_fn, update, 1, m, batch_size=batch,
+                                           load=lambda stored: (stored, None)))
+  train = TrainState(params=jnp.zeros(m), opt_state=(), step=jnp.zeros((), jnp.int32), rng=jnp.zeros(2, jnp.uint32))
+  loop = LoopState(train=train,
+                   env_state=env.reset(jax.random.split(jax.random.key(0), num_envs)),
+                   buffer=replay_init(jnp.zeros(2), capacity), policy_state=jnp.zeros(()),
+                   rng=jax.random.key_data(jax.random.key(1)))
+  loop, metrics = iteration(loop)
+  count, sums = loop.train.step, loop.train.params
+  assert int(count) == m and float(metrics["buffer_size"]) == num_envs
+  assert float(metrics["ids"]) == sum(range(batch))  # sample ids 0 .. batch-1, the same for every update
+  np.testing.assert_allclose(float(metrics["frame_sum"]), np.mean(sums), rtol=1e-6)  # the mean over the M updates
+  assert len(set(np.round(np.asarray(sums), 5))) > 1  # each update drew its own rows
+  rows = np.asarray(loop.buffer.data[:num_envs]).sum(axis=1)  # the 4 frames in the ring
+  assert np.all((sums >= batch * rows.min() - 1e-4) & (sums <= batch * rows.max() + 1e-4))
 
 
 def test_the_policy_acts_once_per_frame_and_the_env_repeats_its_action():

@@ -9,10 +9,11 @@
   differences are gradient differences (AdamW's first steps are nearly
   sign(g) and would magnify rounding of near-zero gradients); the optimizer
   is elementwise after the pmean anyway.
-* "in_loop": three imitation iterations of the tiny preset's in-loop
-  training on 2 devices, no warm-up: the loop arrays' global shapes and
-  shardings, per-device buffer fill, whether the two devices' envs differ,
-  and the losses.
+* "in_loop": three iterations of the tiny preset's in-loop training on 2
+  devices, no warm-up, with the shard_map update above (its compiled
+  program reused): the loop arrays' global shapes and shardings, per-device
+  buffer fill, whether the two devices' envs differ, the losses, and the
+  compiles of each program.
 """
 
 import json
@@ -23,9 +24,9 @@ import numpy as np
 import optax
 
 from mfjax.configs import get_config
-from mfjax.models import MaskFuser
 from mfjax.synthetic import random_batch
-from mfjax.train import create_train_state, data_mesh, make_optimizer, make_update_fn, parallel_update, replicate, shard_batch
+from mfjax.train import data_mesh, make_update_fn, parallel_update, replicate, shard_batch
+from mfjax.train.state import config_initialiser
 from mfjax.train.driving import DrivingWorld
 
 
@@ -33,9 +34,10 @@ def _max_abs(pairs) -> float:
   return max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in pairs)
 
 
-def update_check(model, state0, stage: str, steps: int) -> dict:
+def update_check(model, state0, stage: str, steps: int, steps_2: dict) -> dict:
   config = model.config
   inputs, labels = random_batch(jax.random.key(0), config, config.train.batch_size)
+  inputs = inputs.for_encoder(config.lidar.encoder)  # as the in-loop frames: one update program for both checks
   reference_update = jax.jit(make_update_fn(model, optax.sgd(0.05), stage))
   ids = np.arange(config.train.batch_size, dtype=np.int32)
   state, losses = state0, []
@@ -47,7 +49,8 @@ def update_check(model, state0, stage: str, steps: int) -> dict:
   for mode, devices in (("shard_map", 2), ("pmap", 2)):
     mesh = data_mesh(devices)
     step = parallel_update(make_update_fn(model, optax.sgd(0.05), stage, axis_name="data"), mesh, mode)
-    state = replicate(state0, mesh) if mode == "shard_map" else state0
+    steps_2[mode] = step
+    state = replicate(state0, mesh)  # as the step returns it: one compile (pmap compiles again for a 1-device state)
     batch_in, batch_labels = (shard_batch(inputs, mesh), shard_batch(labels, mesh)) if mode == "shard_map" else (inputs, labels)
     curve = []
     for _ in range(steps):
@@ -59,15 +62,14 @@ def update_check(model, state0, stage: str, steps: int) -> dict:
   return out
 
 
-def in_loop_check(model, state) -> dict:
+def in_loop_check(model, state, step) -> dict:
   mesh = data_mesh(2)
-  optimizer = make_optimizer(model.config.optimizer, model.config.train.steps)
   world = DrivingWorld(model.config)
   loop = world.init_loop(replicate(state, mesh), mesh, seed=0)
-  iteration = world.parallel_iteration(make_update_fn(model, optimizer, "imitation", axis_name="data"), mesh, loop)
+  programs = world.loop_programs(step, mesh, loop)
   losses = []
   for _ in range(3):
-    loop, metrics = iteration(loop)
+    loop, metrics = programs(loop)
     losses.append(float(metrics["total"]))
   image = loop.buffer.data[0].image
   positions = np.asarray(loop.env_state.pipeline_state.ego.position)  # [2 devices, envs per device, 2]
@@ -82,17 +84,22 @@ def in_loop_check(model, state) -> dict:
                                for x in jax.tree.leaves(loop.train.params)),
       "steps": int(loop.train.step),
       "losses": losses,
+      "cache_sizes": programs.cache_sizes(),
   }
 
 
 def main(stage: str, steps: int) -> None:
   config = get_config("tiny")
-  model = MaskFuser(config)
-  optimizer = make_optimizer(config.optimizer, config.train.steps)
-  state = create_train_state(model, optimizer, random_batch(jax.random.key(0), config, 1)[0], 0)  # one initialiser
+  # The initialiser run_training compiles for the tiny preset, on its example batch: the suite's persistent
+  # compilation cache holds it once for this process and the tests' processes.
+  model, _, init, _ = config_initialiser(config)
+  example = jax.jit(lambda key: random_batch(key, config, config.train.batch_size)[0])(jax.random.key(0))
+  state = init(example, jax.random.key(0))
   sgd_state = state.replace(opt_state=optax.sgd(0.05).init(state.params))
-  print(json.dumps({"devices": jax.device_count(), "update": update_check(model, sgd_state, stage, steps),
-                    "in_loop": in_loop_check(model, state)}))
+  steps_2: dict = {}
+  update = update_check(model, sgd_state, stage, steps, steps_2)
+  print(json.dumps({"devices": jax.device_count(), "update": update,
+                    "in_loop": in_loop_check(model, sgd_state, steps_2["shard_map"])}))
 
 
 if __name__ == "__main__":
