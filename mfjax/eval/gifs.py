@@ -1,4 +1,4 @@
-"""GIFs of recorded closed-loop routes (host-side, matplotlib + imageio).
+"""GIFs of recorded closed-loop routes (host-side, matplotlib + Pillow).
 
 `write_route_gif(path, recordings, slot, towns, world_config)` draws one
 recorded route (slot `slot` of `evaluate(..., record=...)['recordings']`):
@@ -23,7 +23,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from mfjax.sim import infractions as inf_lib  # noqa: E402
-from mfjax.sim.render import figure_to_array, render_state  # noqa: E402
+from mfjax.sim.render import figure_to_array, render_state, write_gif  # noqa: E402
 
 # unlabeled, vehicle, road, red light, pedestrian, lane marking, sidewalk
 SEMANTIC_COLOURS = np.array([[0, 0, 0], [0, 0, 142], [128, 64, 128], [250, 30, 30], [220, 20, 60], [157, 234, 50],
@@ -52,8 +52,6 @@ def write_route_gif(path: str, recordings: dict, slot: int, towns, world_config,
   One figure serves every frame: the sensor panels' images are replaced in
   place and only the top-down view is redrawn.
   """
-  import imageio.v2 as imageio
-
   outputs = recordings.get("outputs") or {}
   has_network = "image" in outputs
 
@@ -93,5 +91,5 @@ def write_route_gif(path: str, recordings: dict, slot: int, towns, world_config,
       frames.append(figure_to_array(fig))
   finally:
     plt.close(fig)
-  imageio.mimsave(path, frames, duration=1.0 / fps, loop=0)
+  write_gif(path, frames, fps)
   return len(frames)

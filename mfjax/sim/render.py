@@ -5,7 +5,7 @@ sidewalk / lane marking), buildings and walls, the stop lines coloured by
 their light, the route and its target point, NPC vehicles (blue),
 pedestrians (orange) and the ego (red), optionally with the expert's
 waypoints. `view_m` crops a square around the ego. `save_gif` writes a list
-of states (one env, unbatched, numpy or jax leaves) to a GIF with imageio.
+of states (one env, unbatched, numpy or jax leaves) to a GIF with Pillow.
 """
 
 from __future__ import annotations
@@ -108,18 +108,30 @@ def figure_to_array(fig) -> np.ndarray:
   return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
 
 
+def write_gif(path: str, frames: Sequence[np.ndarray], fps: float) -> None:
+  """Writes [H, W, 3] uint8 RGB frames as a looping GIF, `fps` frames per second.
+
+  Each frame gets its own 256-colour palette from Pillow's fast octree
+  quantiser, without dithering: about 5x faster to encode than the
+  median-cut default (imageio's) on figure frames, and smaller files.
+  """
+  from PIL import Image
+
+  images = [Image.fromarray(np.asarray(f)).quantize(256, method=Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE)
+            for f in frames]
+  images[0].save(path, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
+
+
 def save_gif(path: str, towns: Town, worlds: Sequence[WorldState], config: WorldConfig, waypoints=None,
              view_m: float = 50.0, fps: int = 10) -> None:
   """Renders each state of `worlds` (one env) and writes a GIF to `path`."""
-  import imageio.v2 as imageio
-
   frames = []
   for i, world in enumerate(worlds):
     fig, ax = plt.subplots(figsize=(5, 5), dpi=80)
     render_state(towns, world, config, ax=ax, view_m=view_m, waypoints=None if waypoints is None else waypoints[i])
     frames.append(figure_to_array(fig))
     plt.close(fig)
-  imageio.mimsave(path, frames, duration=1.0 / fps, loop=0)
+  write_gif(path, frames, fps)
 
 
 def unstack(tree, stride: int = 1) -> list:
