@@ -44,6 +44,7 @@ HELP_MODULES = [
     "experiments.bench_compile_flags",
     "experiments.suite_report",
     "experiments.results_ci",
+    "experiments.bench_gif",
     "experiments.flop_estimate",
     "mfjax.sim.evaluate",
     "mfjax.sim.render",
