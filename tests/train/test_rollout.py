@@ -142,3 +142,31 @@ def test_the_policy_acts_once_per_frame_and_the_env_repeats_its_action():
   for k in range(frames_per_call):
     np.testing.assert_allclose(frames[k], np.clip(start + 0.1 * repeat * k, -1, 1), atol=1e-5)
   np.testing.assert_allclose(state.pipeline_state, np.clip(start + 0.1 * repeat * frames_per_call, -1, 1), atol=1e-5)
+
+
+def test_loop_programs_thread_the_rng_through_m_samples_and_average_the_updates():
+  """DrivingWorld's iteration, with stand-in programs: collect once, then M x (sample, step); metrics averaged."""
+  from mfjax.train.driving import LoopPrograms
+
+  calls = []
+
+  def collect(loop):
+    calls.append("collect")
+    return loop.replace(buffer=loop.buffer + 1), {"buffer_size": jnp.float32(7), "reward": jnp.float32(-1)}
+
+  def sample(buffer, rng):
+    calls.append("sample")
+    return (buffer * 10 + rng, None), rng + 1  # the batch depends on the rng it was drawn with
+
+  def step(train, inputs, labels):
+    calls.append("step")
+    return train + 1, {"total": jnp.float32(inputs), "finite": jnp.float32(1)}
+
+  programs = LoopPrograms(collect=collect, sample=sample, step=step, updates_per_iteration=3)
+  loop = LoopState(train=jnp.int32(0), env_state=None, buffer=jnp.int32(0), policy_state=None, rng=jnp.int32(5))
+  loop, metrics = programs(loop)
+  assert calls == ["collect"] + ["sample", "step"] * 3
+  assert int(loop.train) == 3 and int(loop.rng) == 8 and int(loop.buffer) == 1
+  assert float(metrics["total"]) == np.mean([15, 16, 17]) and float(metrics["buffer_size"]) == 7
+  loop, size = programs.warm(loop)
+  assert int(size) == 7 and int(loop.train) == 3 and calls[-1] == "collect"
