@@ -26,15 +26,16 @@ import optax
 from mfjax.configs import get_config
 from mfjax.synthetic import random_batch
 from mfjax.train import data_mesh, make_update_fn, parallel_update, replicate, shard_batch
-from mfjax.train.state import config_initialiser
 from mfjax.train.driving import DrivingWorld
+from mfjax.train.state import config_initialiser, example_inputs
 
 
 def _max_abs(pairs) -> float:
   return max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in pairs)
 
 
-def update_check(model, state0, stage: str, steps: int, steps_2: dict) -> dict:
+def update_check(model, state0, stage: str, steps: int) -> tuple[dict, dict]:
+  """(the "update" part, the 2-device step functions by mode)."""
   config = model.config
   inputs, labels = random_batch(jax.random.key(0), config, config.train.batch_size)
   inputs = inputs.for_encoder(config.lidar.encoder)  # as the in-loop frames: one update program for both checks
@@ -45,7 +46,7 @@ def update_check(model, state0, stage: str, steps: int, steps_2: dict) -> dict:
     state, metrics = reference_update(state, inputs, labels, ids)
     losses.append(float(metrics["total"]))
   reference = state.params
-  out = {"reference": losses}
+  out, steps_2 = {"reference": losses}, {}
   for mode, devices in (("shard_map", 2), ("pmap", 2)):
     mesh = data_mesh(devices)
     step = parallel_update(make_update_fn(model, optax.sgd(0.05), stage, axis_name="data"), mesh, mode)
@@ -59,7 +60,7 @@ def update_check(model, state0, stage: str, steps: int, steps_2: dict) -> dict:
     leaves = [jax.tree.leaves(t) for t in (state.params, reference, state0.params)]
     out[f"{mode}_{devices}"] = {"losses": curve, "max_param_diff": _max_abs(zip(leaves[0], leaves[1])),
                                 "max_param_change": _max_abs(zip(leaves[1], leaves[2]))}
-  return out
+  return out, steps_2
 
 
 def in_loop_check(model, state, step) -> dict:
@@ -93,11 +94,9 @@ def main(stage: str, steps: int) -> None:
   # The initialiser run_training compiles for the tiny preset, on its example batch: the suite's persistent
   # compilation cache holds it once for this process and the tests' processes.
   model, _, init, _ = config_initialiser(config)
-  example = jax.jit(lambda key: random_batch(key, config, config.train.batch_size)[0])(jax.random.key(0))
-  state = init(example, jax.random.key(0))
+  state = init(example_inputs(config), jax.random.key(0))
   sgd_state = state.replace(opt_state=optax.sgd(0.05).init(state.params))
-  steps_2: dict = {}
-  update = update_check(model, sgd_state, stage, steps, steps_2)
+  update, steps_2 = update_check(model, sgd_state, stage, steps)
   print(json.dumps({"devices": jax.device_count(), "update": update,
                     "in_loop": in_loop_check(model, sgd_state, steps_2["shard_map"])}))
 
