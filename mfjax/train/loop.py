@@ -219,13 +219,13 @@ def run_training(
   try:
     programs = _programs(program_config(config), stage, mesh, mode)
     _, _, init, reinit_optimizer = config_initialiser(config)  # the same program, this run's decay step
-    if in_loop:
-      example = example_inputs(config)  # an input batch for init: only its shapes matter
-    else:
-      example, _ = batch_fn(0)
-      if example.batch_size != train.batch_size:
-        raise ValueError(f"batch_fn gives batches of {example.batch_size}, train.batch_size is {train.batch_size}")
-    state = init(example, jax.random.key(train.seed))
+    if not in_loop:
+      first, _ = batch_fn(0)
+      if first.batch_size != train.batch_size:
+        raise ValueError(f"batch_fn gives batches of {first.batch_size}, train.batch_size is {train.batch_size}")
+    # Only the shapes of init's input batch matter: one synthetic batch, so in-loop and offline runs (and the
+    # tests' fixtures) run one initialiser program.
+    state = init(example_inputs(config), jax.random.key(train.seed))
     if init_from is not None:
       state = state.replace(params=restore_params(init_from, state.params))
       state = state.replace(opt_state=reinit_optimizer(state.params))

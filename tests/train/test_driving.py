@@ -89,15 +89,12 @@ def test_bad_arguments_fail_before_anything_is_written(tmp_path):
   assert not out.exists()
 
 
-def test_behaviour_policy_expert_dagger_and_noise():
+def test_behaviour_policy_expert_dagger_and_noise(tiny_state):
   """beta 0: exactly the expert; beta 1: the learner's waypoints through the PID; noise stays in the action box."""
   from mfjax.control import ControllerConfig, init_controller, pid_control
-  from mfjax.synthetic import random_batch
-  from mfjax.train.state import config_initialiser
 
   config = get_config("tiny", overrides=["rollout.dagger_beta=1.0"])
-  model, _, init, _ = config_initialiser(config)  # the initialiser the tests above compiled (same network)
-  state = init(random_batch(jax.random.key(0), config, config.train.batch_size)[0], jax.random.key(0))
+  model, state = MaskFuser(config), tiny_state  # the tiny network (dagger_beta is not a network field)
   world = DrivingWorld(config)
   loop = world.init_loop(state, data_mesh(1), seed=0)
   env_state = jax.tree.map(lambda x: x[0], loop.env_state)

@@ -44,13 +44,13 @@ def test_killed_and_resumed_run_ends_where_an_uninterrupted_one_does(config, tmp
 
 def test_the_update_compiles_once():
   """Imitation with masked-input augmentation: three steps, one compilation."""
-  from mfjax.train.state import config_initialiser
+  from mfjax.train.state import config_initialiser, example_inputs
 
   config = get_config("tiny", overrides=["train.augment_mask_ratio=0.25"])
   model, optimizer, init, _ = config_initialiser(config)  # the tiny network's initialiser, shared with the test above
   batches = synthetic_batch_fn(config)
   mesh = data_mesh(1)
-  state = replicate(init(batches(0)[0], jax.random.key(0)), mesh)
+  state = replicate(init(example_inputs(config), jax.random.key(0)), mesh)
   step = parallel_update(make_update_fn(model, optimizer, "imitation", axis_name="data"), mesh)
   for i in range(3):
     inputs, labels = batches(i)
