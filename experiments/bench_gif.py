@@ -1,7 +1,16 @@
-"""Benchmark (not a test): GIF encoding of figure-like frames with Pillow's quantisers.
+"""Benchmark (not a test): GIF frames, drawn (matplotlib) and encoded (Pillow's quantisers).
 
     python -m experiments.bench_gif                 # 76 frames of 840 x 392, 3 repeats
     python -m experiments.bench_gif --frames 200 --repeats 5
+    python -m experiments.bench_gif --draw          # also: top-down frames of an expert drive, drawn two ways
+
+`--draw` drives the expert in the `cpu` world for 300 steps (one jitted
+scan) and draws every 4th state's top-down view (392 x 392 px) with one
+`mfjax.sim.render.TopDownView` updated in place, and with the axes cleared
+and, as frames were drawn before the view kept its artists, with the axes
+cleared, a new view built and one Line2D per stop line for every frame; it
+prints the median milliseconds per frame (wall and process CPU) and the
+share of pixels on which the two differ.
 
 `mfjax.sim.render.write_gif` gives every frame a 256-colour palette from
 Pillow's fast octree quantiser without dithering. This times it against
@@ -43,11 +52,70 @@ def median_cut_gif(path: str, frames, fps: float) -> None:
   images[0].save(path, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
 
 
+def draw_frames(repeats: int) -> None:
+  """Median ms per top-down frame: one view updated in place vs cleared axes and a new view per frame."""
+  import jax
+  import matplotlib.pyplot as plt
+
+  from mfjax.sim.env import DrivingEnv
+  from mfjax.sim.render import TopDownView, figure_to_array, unstack
+
+  env = DrivingEnv("cpu", split="eval")
+
+  def body(state, _):
+    state = env.step(state, state.info["expert_action"])
+    return state, (state.pipeline_state, state.info["expert_waypoints"])
+
+  worlds, waypoints = jax.jit(lambda key: jax.lax.scan(body, env.reset(key), None, length=300)[1])(jax.random.key(0))
+  worlds, waypoints = unstack(worlds, 4), np.asarray(waypoints)[::4]
+
+  def in_place(ax):
+    view = TopDownView(ax, env.towns, env.config, 40.0)
+    for world, wp in zip(worlds, waypoints):
+      view.update(world, wp)
+      yield
+
+  def rebuilt(ax):
+    for world, wp in zip(worlds, waypoints):
+      ax.cla()
+      view = TopDownView(ax, env.towns, env.config, 40.0)
+      view.update(world, wp)
+      # As frames were drawn before: a Line2D per stop line, not one collection.
+      for segment, colour in zip(view.stop_lines.get_segments(), view.stop_lines.get_colors()):
+        ax.plot(segment[:, 0], segment[:, 1], color=colour, lw=2.5)
+      view.stop_lines.remove()
+      yield
+
+  pixels, rows = {}, []
+  for name, frames in (("one view, updated in place", in_place), ("cleared axes, new artists, a line per stop line", rebuilt)):
+    walls, cpus = [], []
+    for _ in range(repeats):
+      fig, ax = plt.subplots(figsize=(5.6, 5.6), dpi=70)
+      wall, cpu, out = time.perf_counter(), time.process_time(), []
+      for _ in frames(ax):
+        out.append(figure_to_array(fig))
+      walls.append(time.perf_counter() - wall)
+      cpus.append(time.process_time() - cpu)
+      plt.close(fig)
+    pixels[name] = out
+    rows.append(f"| {name} | {1000 * np.median(walls) / len(out):.1f} | {1000 * np.median(cpus) / len(out):.1f} |")
+  a, b = pixels.values()
+  differ = np.mean([np.mean(np.any(x != y, -1)) for x, y in zip(a, b)])
+  print(f"{len(worlds)} top-down frames of {a[0].shape[1]} x {a[0].shape[0]}, median of {repeats}; "
+        f"pixels that differ between the two: {100 * differ:.3f} %")
+  print("| drawing | ms per frame (wall) | ms per frame (CPU) |")
+  print("|---|---|---|")
+  print("\n".join(rows))
+
+
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--frames", type=int, default=76)
   parser.add_argument("--repeats", type=int, default=3)
+  parser.add_argument("--draw", action="store_true", help="also time drawing top-down frames of an expert drive")
   args = parser.parse_args(argv)
+  if args.draw:
+    draw_frames(args.repeats)
   frames = synthetic_frames(args.frames)
   out = tempfile.mkdtemp(prefix="bench_gif_")
   print(f"{args.frames} frames of {frames[0].shape[1]} x {frames[0].shape[0]}, median of {args.repeats}")

@@ -1,14 +1,20 @@
-"""Bootstrap 95 % intervals for a closed-loop run's scores, and paired differences between its mask ratios.
+"""Bootstrap 95 % intervals for a closed-loop run's scores, paired differences between mask ratios or two models.
 
     python -m experiments.results_ci results/shipped_cpu_imitation/results.json
     python -m experiments.results_ci RESULTS.json --agent model-run-600 --key rc --baseline 0
+    python -m experiments.results_ci NEW.json --agent model-b-900 \
+        --versus results/shipped_cpu_imitation/results.json:model-cpu_imitation-600
 
 Reads the per-episode rows of `experiments.closed_loop`'s results.json and,
 for each agent and mask ratio, prints the mean of `--key` (ds, rc or
 penalty) with its percentile-bootstrap interval over the suite's routes
 (each route the mean over its repeats), and the paired difference to the
 `--baseline` ratio over the same routes and repeats (mfjax.eval.stats).
-Markdown, to paste beside the run's results.md.
+With `--versus FILE:AGENT` it prints instead, per mask ratio, both agents'
+means and the paired difference (this run's agent minus FILE's) over the
+routes both were scored on; the two must share the suite (tag and seed),
+the world, the repeats and the ratio's routes. Markdown, to paste beside
+the run's results.md.
 """
 
 from __future__ import annotations
@@ -35,6 +41,33 @@ def table(results: dict, agents: list[str], key: str, baseline: float, level: fl
   return "\n".join(lines)
 
 
+def versus_table(result: dict, name: str, other: dict, other_name: str, key: str, level: float, resamples: int) -> str:
+  """Per mask ratio: both agents' means and mean(result - other) over shared routes, paired."""
+  for field in ("suite", "world"):
+    a, b = result.get(field), other.get(field)
+    if field == "suite":
+      a, b = (a or {}).get("tag"), (b or {}).get("tag")
+      seeds = (result.get("suite") or {}).get("seed"), (other.get("suite") or {}).get("seed")
+      if seeds[0] != seeds[1]:
+        raise ValueError(f"{name} and {other_name} were scored on suites of different seeds {seeds}: not paired")
+    if a != b:
+      raise ValueError(f"{name} and {other_name} differ in {field}: {a!r} vs {b!r}: not paired")
+  if result["repeats"] != other["repeats"]:
+    raise ValueError(f"{name} has {result['repeats']} repeats, {other_name} {other['repeats']}: not paired")
+  mine, theirs = per_route(result["routes"], key), per_route(other["routes"], key)
+  shared = [r for r in mine if r in theirs]
+  if not shared:
+    raise ValueError(f"{name} and {other_name} share no mask ratio ({sorted(mine)} vs {sorted(theirs)})")
+  pct = f"{100 * level:g} %"
+  lines = [f"| mask ratio | routes x repeats | {other_name} {key} [{pct} CI] | {name} {key} [{pct} CI] | "
+           f"{name} minus {other_name} [{pct} CI, paired] |", "|---|---|---|---|---|"]
+  for ratio in shared:
+    a, b = theirs[ratio], mine[ratio]
+    lines.append(f"| {ratio:g} | {len(b)} x {result['repeats']} | {mean_ci(a, level, resamples)} | "
+                 f"{mean_ci(b, level, resamples)} | {paired_difference_ci(a, b, level, resamples)} |")
+  return "\n".join(lines)
+
+
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0], epilog=__doc__.split("\n\n", 2)[2],
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -44,6 +77,8 @@ def main(argv=None) -> None:
   parser.add_argument("--baseline", type=float, default=0.0, help="mask ratio the differences are taken to")
   parser.add_argument("--level", type=float, default=0.95)
   parser.add_argument("--resamples", type=int, default=10_000)
+  parser.add_argument("--versus", metavar="FILE:AGENT",
+                      help="compare --agent (one) with AGENT of another results.json, paired over shared routes")
   args = parser.parse_args(argv)
   with open(args.results) as f:
     results = json.load(f)
@@ -51,7 +86,23 @@ def main(argv=None) -> None:
   missing = [a for a in agents if a not in results]
   if missing:
     parser.error(f"no agent {missing} in {args.results}; it holds {list(results)}")
-  print(table(results, agents, args.key, args.baseline, args.level, args.resamples))
+  if args.versus is None:
+    print(table(results, agents, args.key, args.baseline, args.level, args.resamples))
+    return
+  path, sep, other_name = args.versus.rpartition(":")
+  if not sep or not path or not other_name:
+    parser.error(f"--versus wants FILE:AGENT, got {args.versus!r}")
+  if len(agents) != 1:
+    parser.error(f"--versus compares one agent: name it with --agent (this file holds {list(results)})")
+  with open(path) as f:
+    others = json.load(f)
+  if other_name not in others:
+    parser.error(f"no agent {other_name!r} in {path}; it holds {list(others)}")
+  try:
+    print(versus_table(results[agents[0]], agents[0], others[other_name], other_name, args.key, args.level,
+                       args.resamples))
+  except ValueError as error:
+    parser.error(str(error))
 
 
 if __name__ == "__main__":

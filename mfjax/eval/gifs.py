@@ -3,7 +3,7 @@
 `write_route_gif(path, recordings, slot, towns, world_config)` draws one
 recorded route (slot `slot` of `evaluate(..., record=...)['recordings']`):
 
-  * the top-down view (`mfjax.sim.render.render_state`) with the agent's
+  * the top-down view (`mfjax.sim.render.TopDownView`) with the agent's
     waypoints (the model's prediction; the expert's plan for the expert);
   * for agents with a network: the camera as the network saw it (damaged),
     the LiDAR BEV histogram (red: below the height split, green: above), the
@@ -23,7 +23,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from mfjax.sim import infractions as inf_lib  # noqa: E402
-from mfjax.sim.render import figure_to_array, render_state, write_gif  # noqa: E402
+from mfjax.sim.render import TopDownView, figure_to_array, write_gif  # noqa: E402
 
 # unlabeled, vehicle, road, red light, pedestrian, lane marking, sidewalk
 SEMANTIC_COLOURS = np.array([[0, 0, 0], [0, 0, 142], [128, 64, 128], [250, 30, 30], [220, 20, 60], [157, 234, 50],
@@ -49,8 +49,8 @@ def write_route_gif(path: str, recordings: dict, slot: int, towns, world_config,
                     view_m: float = 40.0) -> int:
   """Writes the GIF of recorded slot `slot`; returns the number of frames.
 
-  One figure serves every frame: the sensor panels' images are replaced in
-  place and only the top-down view is redrawn.
+  One figure and one set of artists serve every frame: the sensor panels'
+  images and the top-down view's artists are updated in place.
   """
   outputs = recordings.get("outputs") or {}
   has_network = "image" in outputs
@@ -76,6 +76,7 @@ def write_route_gif(path: str, recordings: dict, slot: int, towns, world_config,
       ax.set_yticks([])
   else:
     fig, top = plt.subplots(figsize=(5.6, 5.6), dpi=70)
+  view = TopDownView(top, towns, world_config, view_m)
   frames = []
   try:
     for t in range(frame_count(recordings, slot)):
@@ -84,10 +85,8 @@ def write_route_gif(path: str, recordings: dict, slot: int, towns, world_config,
       if has_network:
         for artist, image in zip(artists, panel_images(t)):
           artist.set_data(image)
-      top.cla()
-      render_state(towns, world, world_config, ax=top, view_m=view_m, waypoints=waypoints,
-                   title=f"{title}  t={float(world.time):.1f}s  v={float(world.ego.speed):.1f}m/s  "
-                         f"RC={float(world.progress.completion):.1f}%")
+      view.update(world, waypoints, title=f"{title}  t={float(world.time):.1f}s  v={float(world.ego.speed):.1f}m/s  "
+                                          f"RC={float(world.progress.completion):.1f}%")
       frames.append(figure_to_array(fig))
   finally:
     plt.close(fig)

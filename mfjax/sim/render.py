@@ -4,8 +4,10 @@
 sidewalk / lane marking), buildings and walls, the stop lines coloured by
 their light, the route and its target point, NPC vehicles (blue),
 pedestrians (orange) and the ego (red), optionally with the expert's
-waypoints. `view_m` crops a square around the ego. `save_gif` writes a list
-of states (one env, unbatched, numpy or jax leaves) to a GIF with Pillow.
+waypoints. `view_m` crops a square around the ego. `TopDownView` is the same
+drawing kept on one axes and moved from state to state (for frames of a
+GIF). `save_gif` writes a list of states (one env, unbatched, numpy or jax
+leaves) to a GIF with Pillow.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from matplotlib.collections import PolyCollection  # noqa: E402
+from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
 
 from mfjax.sim import lights as lights_lib  # noqa: E402
 from mfjax.sim.config import WorldConfig  # noqa: E402
@@ -40,66 +42,112 @@ def _corners(center, yaw, half) -> np.ndarray:
   return center[:, None] + np.stack([c * local[..., 0] - s * local[..., 1], s * local[..., 0] + c * local[..., 1]], -1)
 
 
+class TopDownView:
+  """The top-down view of one env on a matplotlib axes, redrawn in place frame after frame.
+
+  `update(world, waypoints, title)` moves every artist to the new state (the
+  ground crop, buildings and walls, stop lines coloured by their light, the
+  route and its target point, NPC vehicles in blue, pedestrians in orange, the
+  ego in red, the waypoints in white) instead of clearing the axes and
+  building new artists: a GIF of a route keeps one figure and one set of
+  artists. World frame, metres; `view_m` crops a square of +-view_m around
+  the ego (None: the whole town).
+  """
+
+  def __init__(self, ax, towns: Town, config: WorldConfig, view_m: float | None = 60.0):
+    self.ax, self.towns, self.config, self.view_m = ax, towns, config, view_m
+    self._town = self._route = None
+    # Draw order as matplotlib sorts it (zorder, then insertion): ground, statics, vehicles,
+    # pedestrians, ego; then stop lines, route, target point, waypoints.
+    self.ground = ax.imshow(np.zeros((1, 1)), origin="lower", cmap=GROUND_COLOURS, vmin=0, vmax=3,
+                            interpolation="nearest")
+    self.statics = ax.add_collection(PolyCollection([]))
+    self.vehicles = ax.add_collection(PolyCollection([], facecolors="#1f6fd1", edgecolors="k", linewidths=0.5))
+    self.pedestrians = ax.add_collection(PolyCollection([], facecolors="#ff851b"))
+    self.ego = ax.add_collection(PolyCollection([], facecolors="#e8112d", edgecolors="w", linewidths=0.8))
+    self.stop_lines = ax.add_collection(LineCollection([], linewidths=2.5, zorder=2))
+    (self.route,) = ax.plot([], [], color="#00bcd4", lw=1.0, alpha=0.8)
+    (self.target,) = ax.plot([], [], "o", color="#e040fb", ms=5)
+    (self.waypoints,) = ax.plot([], [], "w.", ms=6)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+  def _set_town(self, k: int) -> None:
+    towns = self.towns
+    raster = np.asarray(towns.raster[k])
+    statics = jax.tree.map(lambda x: np.asarray(x[k]), towns.statics)
+    valid = statics.valid
+    self.statics.set_verts(_corners(statics.center[valid], statics.yaw[valid], statics.half_extent[valid]))
+    self.statics.set_facecolor(np.where(statics.kind[valid, None] == 0, [[0.55, 0.27, 0.2, 1]], [[0.1, 0.1, 0.1, 1]]))
+    lights = jax.tree.map(lambda x: np.asarray(x[k]), towns.lights)
+    self._light_ids = np.flatnonzero(lights.valid)
+    d = np.stack([-np.sin(lights.direction), np.cos(lights.direction)], -1) * lights.half_width[:, None]
+    p = lights.position[:, :2]
+    self.stop_lines.set_segments(np.stack([p - d, p + d], 1)[self._light_ids])
+    self._raster, self._origin, self._town = raster, np.asarray(towns.origin[k]), k
+
+  def update(self, world: WorldState, waypoints: np.ndarray | None = None, title: str | None = None) -> None:
+    """Moves the artists to `world` (one env's unbatched state; numpy or jax leaves)."""
+    world = jax.tree.map(np.asarray, world)
+    config, towns, view_m = self.config, self.towns, self.view_m
+    k, r = int(world.town), int(world.route)
+    if k != self._town:
+      self._set_town(k)
+      self._route = None
+    if r != self._route:
+      n = int(towns.routes.num_points[k, r])
+      route = np.asarray(towns.routes.points[k, r, :n])
+      self.route.set_data(route[:, 0], route[:, 1])
+      self._route = r
+    raster, origin, res = self._raster, self._origin, config.raster_resolution_m
+    ego_pos = world.ego.position
+    if view_m is not None:
+      lo = np.floor((ego_pos - view_m - origin) / res).astype(int).clip(0)
+      hi = np.ceil((ego_pos + view_m - origin) / res).astype(int)
+      hi = np.minimum(hi, [raster.shape[1], raster.shape[0]])
+      crop = raster[lo[1]:hi[1], lo[0]:hi[0]]
+      extent = [origin[0] + lo[0] * res, origin[0] + hi[0] * res, origin[1] + lo[1] * res, origin[1] + hi[1] * res]
+    else:
+      crop = raster
+      extent = [origin[0], origin[0] + raster.shape[1] * res, origin[1], origin[1] + raster.shape[0] * res]
+    self.ground.set_data(crop)
+    self.ground.set_extent(extent)
+    states = np.asarray(_light_states(towns, k, world.time + world.clock_offset, config))
+    self.stop_lines.set_color([LIGHT_COLOURS[int(s)] for s in states[self._light_ids]])
+    self.target.set_data(*([v] for v in world.progress.target_point))
+    veh = world.vehicles
+    self.vehicles.set_verts(_corners(veh.position[veh.valid], veh.yaw[veh.valid],
+                                     0.5 * np.stack([veh.length, veh.width], -1)[veh.valid]))
+    peds = world.pedestrians
+    half = np.full((int(peds.valid.sum()), 2), 0.5 * config.traffic.pedestrian_size_m)
+    self.pedestrians.set_verts(_corners(peds.position[peds.valid], peds.yaw[peds.valid], half))
+    ego_center = ego_pos + config.ego.rear_axle_to_center_m * np.array([np.cos(world.ego.yaw), np.sin(world.ego.yaw)])
+    ego_half = np.array([[0.5 * config.ego.length_m, 0.5 * config.ego.width_m]])
+    self.ego.set_verts(_corners(ego_center[None], np.array([world.ego.yaw]), ego_half))
+    if waypoints is not None:
+      c, s = np.cos(world.ego.yaw), np.sin(world.ego.yaw)
+      wp = ego_pos + np.asarray(waypoints) @ np.array([[c, s], [-s, c]])
+      self.waypoints.set_data(wp[:, 0], wp[:, 1])
+    else:
+      self.waypoints.set_data([], [])
+    if view_m is not None:
+      self.ax.set_xlim(ego_pos[0] - view_m, ego_pos[0] + view_m)
+      self.ax.set_ylim(ego_pos[1] - view_m, ego_pos[1] + view_m)
+    else:
+      self.ax.set_xlim(extent[0], extent[1])
+      self.ax.set_ylim(extent[2], extent[3])
+    self.ax.set_title(title or f"town {k} route {r}  t={float(world.time):.1f}s  v={float(world.ego.speed):.1f}m/s  "
+                      f"RC={float(world.progress.completion):.1f}%", fontsize=8)
+
+
 def render_state(towns: Town, world: WorldState, config: WorldConfig, ax=None, view_m: float | None = 60.0,
                  waypoints: np.ndarray | None = None, title: str | None = None):
-  """Draws one env's state on `ax` (a new 6 x 6 inch figure when None); returns the figure."""
-  world = jax.tree.map(np.asarray, world)
-  k, r = int(world.town), int(world.route)
+  """Draws one env's state on `ax` (a new 6 x 6 inch figure when None); returns the figure (see `TopDownView`)."""
   if ax is None:
-    fig, ax = plt.subplots(figsize=(6, 6))
-  fig = ax.figure
-  raster = np.asarray(towns.raster[k])
-  origin = np.asarray(towns.origin[k])
-  res = config.raster_resolution_m
-  ego_pos = world.ego.position
-  if view_m is not None:
-    lo = np.floor((ego_pos - view_m - origin) / res).astype(int).clip(0)
-    hi = np.ceil((ego_pos + view_m - origin) / res).astype(int)
-    hi = np.minimum(hi, [raster.shape[1], raster.shape[0]])
-    crop = raster[lo[1]:hi[1], lo[0]:hi[0]]
-    extent = [origin[0] + lo[0] * res, origin[0] + hi[0] * res, origin[1] + lo[1] * res, origin[1] + hi[1] * res]
-  else:
-    crop = raster
-    extent = [origin[0], origin[0] + raster.shape[1] * res, origin[1], origin[1] + raster.shape[0] * res]
-  ax.imshow(crop, origin="lower", extent=extent, cmap=GROUND_COLOURS, vmin=0, vmax=3, interpolation="nearest")
-  statics = jax.tree.map(lambda x: np.asarray(x[k]), towns.statics)
-  valid = statics.valid
-  ax.add_collection(PolyCollection(_corners(statics.center[valid], statics.yaw[valid], statics.half_extent[valid]),
-                                   facecolors=np.where(statics.kind[valid, None] == 0, [[0.55, 0.27, 0.2, 1]], [[0.1, 0.1, 0.1, 1]])))
-  # Stop lines, coloured by light state.
-  lights = jax.tree.map(lambda x: np.asarray(x[k]), towns.lights)
-  states = np.asarray(_light_states(towns, k, world.time + world.clock_offset, config))
-  for g in np.flatnonzero(lights.valid):
-    d = np.array([-np.sin(lights.direction[g]), np.cos(lights.direction[g])]) * lights.half_width[g]
-    p = lights.position[g]
-    ax.plot([p[0] - d[0], p[0] + d[0]], [p[1] - d[1], p[1] + d[1]], color=LIGHT_COLOURS[int(states[g])], lw=2.5)
-  n = int(towns.routes.num_points[k, r])
-  route = np.asarray(towns.routes.points[k, r, :n])
-  ax.plot(route[:, 0], route[:, 1], color="#00bcd4", lw=1.0, alpha=0.8)
-  ax.plot(*world.progress.target_point, "o", color="#e040fb", ms=5)
-  veh = world.vehicles
-  ax.add_collection(PolyCollection(_corners(veh.position[veh.valid], veh.yaw[veh.valid], 0.5 * np.stack([veh.length, veh.width], -1)[veh.valid]),
-                                   facecolors="#1f6fd1", edgecolors="k", linewidths=0.5))
-  peds = world.pedestrians
-  half = np.full((int(peds.valid.sum()), 2), 0.5 * config.traffic.pedestrian_size_m)
-  ax.add_collection(PolyCollection(_corners(peds.position[peds.valid], peds.yaw[peds.valid], half), facecolors="#ff851b"))
-  ego_center = ego_pos + config.ego.rear_axle_to_center_m * np.array([np.cos(world.ego.yaw), np.sin(world.ego.yaw)])
-  ego_half = np.array([[0.5 * config.ego.length_m, 0.5 * config.ego.width_m]])
-  ax.add_collection(PolyCollection(_corners(ego_center[None], np.array([world.ego.yaw]), ego_half), facecolors="#e8112d",
-                                   edgecolors="w", linewidths=0.8))
-  if waypoints is not None:
-    c, s = np.cos(world.ego.yaw), np.sin(world.ego.yaw)
-    wp = ego_pos + np.asarray(waypoints) @ np.array([[c, s], [-s, c]])
-    ax.plot(wp[:, 0], wp[:, 1], "w.", ms=6)
-  if view_m is not None:
-    ax.set_xlim(ego_pos[0] - view_m, ego_pos[0] + view_m)
-    ax.set_ylim(ego_pos[1] - view_m, ego_pos[1] + view_m)
-  ax.set_aspect("equal")
-  ax.set_xticks([])
-  ax.set_yticks([])
-  ax.set_title(title or f"town {k} route {r}  t={float(world.time):.1f}s  v={float(world.ego.speed):.1f}m/s  "
-               f"RC={float(world.progress.completion):.1f}%", fontsize=8)
-  return fig
+    _, ax = plt.subplots(figsize=(6, 6))
+  TopDownView(ax, towns, config, view_m).update(world, waypoints, title)
+  return ax.figure
 
 
 def figure_to_array(fig) -> np.ndarray:
@@ -125,11 +173,14 @@ def write_gif(path: str, frames: Sequence[np.ndarray], fps: float) -> None:
 def save_gif(path: str, towns: Town, worlds: Sequence[WorldState], config: WorldConfig, waypoints=None,
              view_m: float = 50.0, fps: int = 10) -> None:
   """Renders each state of `worlds` (one env) and writes a GIF to `path`."""
+  fig, ax = plt.subplots(figsize=(5, 5), dpi=80)
+  view = TopDownView(ax, towns, config, view_m)
   frames = []
-  for i, world in enumerate(worlds):
-    fig, ax = plt.subplots(figsize=(5, 5), dpi=80)
-    render_state(towns, world, config, ax=ax, view_m=view_m, waypoints=None if waypoints is None else waypoints[i])
-    frames.append(figure_to_array(fig))
+  try:
+    for i, world in enumerate(worlds):
+      view.update(world, None if waypoints is None else waypoints[i])
+      frames.append(figure_to_array(fig))
+  finally:
     plt.close(fig)
   write_gif(path, frames, fps)
 

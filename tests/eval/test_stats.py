@@ -74,3 +74,20 @@ def test_per_route_means_over_repeats_and_the_markdown_table(capsys, tmp_path):
   results_ci.main([str(path)])
   out = capsys.readouterr().out
   assert "| model-x | 0.5 | 3 x 2 | 50.50 [" in out and "-10.00 [-10.00, -10.00]" in out
+
+
+def test_two_models_are_compared_paired_over_their_shared_routes(capsys, tmp_path):
+  """--versus: B = A - 10 at ratio 0.5 on every route (the rows above): the paired difference is exactly -10."""
+  a = {"suite": {"tag": "s@v1", "seed": 0}, "world": "tiny", "repeats": 2,
+       "routes": [r for r in _rows() if r["mask_ratio"] == 0.0]}
+  b = dict(a, routes=[dict(r, mask_ratio=0.0) for r in _rows() if r["mask_ratio"] == 0.5])
+  old, new = tmp_path / "old.json", tmp_path / "new.json"
+  old.write_text(json.dumps({"model-a": a}))
+  new.write_text(json.dumps({"model-b": b}))
+  results_ci.main([str(new), "--agent", "model-b", "--versus", f"{old}:model-a"])
+  out = capsys.readouterr().out
+  assert "| 0 | 3 x 2 | 60.50 [" in out and "| 50.50 [" in out and "-10.00 [-10.00, -10.00]" in out
+  new.write_text(json.dumps({"model-b": dict(b, suite={"tag": "s@v1", "seed": 1})}))
+  with pytest.raises(SystemExit):
+    results_ci.main([str(new), "--agent", "model-b", "--versus", f"{old}:model-a"])
+  assert "different seeds" in capsys.readouterr().err
