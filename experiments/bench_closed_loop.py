@@ -10,8 +10,10 @@ with the embedded model (`mfjax/assets/cpu_imitation`, or --checkpoint):
   * old: `slots=None`, one slot per episode, no refills; the batch runs
     until its last episode ends;
   * new: `slots=B` (--slots), ended episodes replaced by pending ones
-    between chunks. It refuses to run when B is not below the episode
-    count (nothing would be refilled: the two modes would be one batch).
+    between chunks, and the batch halved once nothing is pending and at
+    most half of it is live (`evaluate`'s compaction). It refuses to run
+    when B is not below the episode count (nothing would be refilled: the
+    two modes would be one batch).
 
 Per mode it prints the median wall seconds of a chunk, env-s per wall-s
 (B x simulated s per wall s: every slot, live or dead, costs the same
@@ -86,7 +88,7 @@ def main(argv=None) -> dict:
     o["wall_s"] = old_chunks * float(np.median(o["chunk_wall_s"]))
     o["chunks"], o["sim_s"] = old_chunks, old_chunks * t["chunk_s"]
     o["route_sim_s_per_wall_s"] = route_s / o["wall_s"]
-    o["dead_fraction"] = 1.0 - route_s / (o["slots"] * o["sim_s"])
+    o["dead_fraction"] = 1.0 - route_s / (o["slots"] * o["sim_s"])  # a fixed batch: slot-s = B x sim-s
     differ = None
 
   def row(name, timing, note=""):
@@ -99,7 +101,7 @@ def main(argv=None) -> dict:
   print(f"{len(end_times)} episodes, {route_s:.0f} s of driving (end times {end_times.min():.0f} to {end_times.max():.0f} s), "
         f"chunk {t['chunk_s']:.1f} s; env-s/wall-s from the median chunk, the rest over the whole run:")
   row("old (slots=None)", o, "" if args.old == "full" else f"  (wall = {old_chunks} x median of {args.old_chunks} timed chunks)")
-  row(f"new (slots={t['slots']})", t, f"  ({t['refills']} refills)")
+  row(f"new (slots={t['slots']})", t, f"  ({t['refills']} refills, widths {t['widths']})")
   speedup = o["wall_s"] / t["wall_s"]
   print(f"speedup of the evaluation (route-s per wall-s, new / old): {speedup:.2f}x"
         + ("" if differ is None else f";  episodes whose results differ between the modes: {differ}"))

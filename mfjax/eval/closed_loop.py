@@ -17,7 +17,11 @@ runs a compiled chunk of decisions; between chunks the host harvests every
 slot whose episode has ended (or reached `max_time_s`) and refills it with
 the next pending episode: `Loop.refill` resets all B slots from their
 `EpisodeInputs` and keeps the fresh state only where the mask is set. Shapes
-never change, so the run compiles `run` once and `refill` once. Ended routes
+do not change while episodes are pending, so the run compiles `run` once and
+`refill` once. Once none is pending and at most half the slots are live
+(pools of `compact_min_slots` or more), the live slots are gathered into a
+batch half as wide, which costs one more compile of `run` and halves the
+network's work from there on; it repeats down to the recorded slots. Ended routes
 keep stepping until harvested with their progress, infractions and end time
 frozen by the sim (`infractions.update_infractions`, `world.step` only update
 while the status is RUNNING), so a result read at harvest equals the result
@@ -51,10 +55,11 @@ blocked / timed_out, or running if the episode was cut at `max_time_s`),
 end_time_s, driven_km (odometer) and completed_km (RC / 100 * counted
 length). Per mask ratio (`summary[str(ratio)]`): `metrics.aggregate` over
 the repeats. Timing (`timing`): compile_s; wall_s of the loop; slots (B),
-episodes, chunks, refills; env_sim_s_per_wall_s = B * simulated seconds /
-wall_s (every slot, live or not, costs the same network time);
-route_sim_s_per_wall_s = sum of episode end times / wall_s (useful simulated
-driving); dead_fraction = 1 - route-s / slot-s, the share of the network's
+widths (B and each compacted width), episodes, chunks, refills; slot_sim_s =
+the sum over chunks of the batch width x simulated seconds;
+env_sim_s_per_wall_s = slot_sim_s / wall_s (every slot, live or not, costs
+the same network time); route_sim_s_per_wall_s = sum of episode end times /
+wall_s (useful simulated driving); dead_fraction = 1 - route-s / slot-s, the share of the network's
 work spent on slots whose episode had ended (or that were empty);
 chunk_wall_s, the wall seconds of each chunk. `time_split` times the
 separately jitted parts.
@@ -312,6 +317,10 @@ def summarise(results: Sequence[dict], mask_ratios: Sequence[float], repeats: in
 
 
 DEFAULT_SLOTS = 48
+# Once no episode is pending and at most half the slots are live, the live slots are gathered into a
+# batch half as wide (one more compile of `run` per width), down to the recorded slots; pools narrower
+# than this are left alone (a compile costs more than their dead slots).
+COMPACT_MIN_SLOTS = 8
 
 
 def resolve_slots(slots: Optional[int], num_episodes: int, num_recorded: int = 0) -> int:
@@ -329,7 +338,7 @@ def evaluate(agent, suite: Suite, mask_ratio: float | Sequence[float] = 0.0, rep
              world: WorldConfig | str = "cpu", *, params: Any = None, slots: Optional[int] = DEFAULT_SLOTS,
              chunk_s: float = 5.0, max_time_s: Optional[float] = None, record: Sequence[int] = (),
              record_every: int = 5, initial_state_fn: Optional[Callable[[State], State]] = None,
-             verbose: bool = False) -> dict:
+             compact_min_slots: int = COMPACT_MIN_SLOTS, verbose: bool = False) -> dict:
   """Drives `agent` on every episode of `suite` (routes x repeats x mask ratios) in a pool of slots.
 
   Args:
@@ -351,6 +360,10 @@ def evaluate(agent, suite: Suite, mask_ratio: float | Sequence[float] = 0.0, rep
     record_every: keep every n-th decision of the recorded episodes.
     initial_state_fn: optional State -> State applied to each episode's
       first state (for scripted scenarios); hashable, it is a jit static.
+    compact_min_slots: with a pool of at least this many slots, once no
+      episode is pending and at most half the slots are live, the live
+      slots are gathered into a batch half as wide (never below the
+      recorded slots), so ended routes stop costing network time.
     verbose: print progress per chunk.
 
   Returns:
@@ -394,7 +407,7 @@ def evaluate(agent, suite: Suite, mask_ratio: float | Sequence[float] = 0.0, rep
   elapsed = np.zeros(width)  # simulated s of each slot's episode
   results: list[Optional[dict]] = [None] * num
   frames: dict[int, list] = {e: [] for e in record}
-  chunk_wall, refills, sim_s = [], 0, 0.0
+  chunk_wall, refills, sim_s, slot_sim_s, widths = [], 0, 0.0, 0.0, [width]
   start = time.perf_counter()
   while (occupant >= 0).any():
     tick = time.perf_counter()
@@ -402,6 +415,7 @@ def evaluate(agent, suite: Suite, mask_ratio: float | Sequence[float] = 0.0, rep
     done = np.asarray(carry.env_state.done) > 0
     chunk_wall.append(time.perf_counter() - tick)
     sim_s += chunk_sim_s
+    slot_sim_s += len(occupant) * chunk_sim_s
     elapsed += chunk_sim_s
     if recs is not None:
       recs = jax.tree.map(np.asarray, recs)
@@ -425,15 +439,26 @@ def evaluate(agent, suite: Suite, mask_ratio: float | Sequence[float] = 0.0, rep
         slot_rows = rows.take(np.maximum(occupant, 0))
         carry = loop.refill(carry, slot_rows, fill, initial_state_fn=initial_state_fn)
         refills += int(fill.sum())
+    live = occupant >= 0
+    half = len(occupant) // 2
+    if pool and not queue and live.any() and len(occupant) >= compact_min_slots and live.sum() <= half \
+        and half >= len(record_slots):
+      # Live slots in ascending order: a recorded episode (slots 0..R-1) moves to a lower slot, still < R.
+      keep = np.concatenate([np.flatnonzero(live), np.flatnonzero(~live)])[:half]
+      carry = jax.tree.map(lambda x: x[keep], carry)
+      occupant, elapsed = occupant[keep], elapsed[keep]
+      compiled, seconds = loop.compiled(params, carry)
+      compile_s += seconds
+      widths.append(half)
     if verbose:
       finished = [r for r in results if r is not None]
       rc = np.mean([r["rc"] for r in finished]) if finished else float("nan")
-      print(f"  sim {sim_s:6.0f} s  ended {len(finished)}/{num}  live slots {int((occupant >= 0).sum())}/{width}  "
+      print(f"  sim {sim_s:6.0f} s  ended {len(finished)}/{num}  live slots {int((occupant >= 0).sum())}/{len(occupant)}  "
             f"pending {len(queue)}  mean RC of ended {rc:5.1f}%  ({time.perf_counter() - start:.0f} s)", flush=True)
   wall_s = time.perf_counter() - start
   route_sim_s = float(sum(r["end_time_s"] for r in results))
-  slot_sim_s = width * sim_s
   timing = {"compile_s": compile_s, "wall_s": wall_s, "sim_s": sim_s, "batch": width, "slots": width,
+            "widths": widths, "slot_sim_s": slot_sim_s,
             "episodes": num, "refill": pool, "refills": refills, "chunks": len(chunk_wall), "chunk_s": chunk_sim_s,
             "decisions": int(round(sim_s / decision_s)), "env_sim_s_per_wall_s": slot_sim_s / max(wall_s, 1e-9),
             "route_sim_s_per_wall_s": route_sim_s / max(wall_s, 1e-9),

@@ -122,20 +122,27 @@ def test_slot_pool_results_do_not_depend_on_the_slot_count_or_order(one_slot):
   record = (4, 1)
   every = evaluate(ExpertAgent(), POOL, [0.0], 3, WORLD, slots=None, record=record)  # B = 6, no refills
   two = evaluate(ExpertAgent(), POOL, [0.0], 3, WORLD, slots=2, record=record)  # B = 2, queue 4, 1, 0, 2, 3, 5
+  # A pool of 6 with nothing pending: once 3 or fewer are live, they are gathered into 3 slots (not below the 2
+  # recorded ones). Chunks of 1 s, so that the episodes end in different chunks.
+  compacted = evaluate(ExpertAgent(), POOL, [0.0], 3, WORLD, slots=6, record=record, compact_min_slots=2, chunk_s=1.0)
   end_times = [r["end_time_s"] for r in every["routes"]]
   assert len(set(end_times)) > 1 and all(r["status"] == "completed" for r in every["routes"])  # the pool has work
   assert [r["repeat"] for r in every["routes"]] == [0, 0, 1, 1, 2, 2]  # episode order
-  assert every["routes"] == two["routes"] == one["routes"] == again["routes"]
+  assert every["routes"] == two["routes"] == one["routes"] == again["routes"] == compacted["routes"]
   assert every["timing"]["refills"] == 0 and two["timing"]["refills"] == 4 and two["timing"]["slots"] == 2
-  # The dead share of the network's work: B * run time - the episodes' own time, over B * run time.
-  for result in (every, two, one):
+  assert every["timing"]["widths"] == [6] and two["timing"]["widths"] == [2] and compacted["timing"]["widths"] == [6, 3]
+  # The dead share of the network's work: slot-seconds run - the episodes' own time, over slot-seconds run.
+  for result in (every, two, one, compacted):
     t = result["timing"]
-    assert t["dead_fraction"] == pytest.approx(1.0 - sum(end_times) / (t["slots"] * t["sim_s"]))
+    assert t["dead_fraction"] == pytest.approx(1.0 - sum(end_times) / t["slot_sim_s"])
+  assert every["timing"]["slot_sim_s"] == pytest.approx(6 * every["timing"]["sim_s"])
+  assert compacted["timing"]["slot_sim_s"] < every["timing"]["slot_sim_s"]
   # Recordings follow the episode, not the slot: the same frames up to each episode's end.
   for k, episode in enumerate(record):
-    a, b = (jax.tree.map(lambda x: x[:, k], r["recordings"]["world"]) for r in (every, two))
+    a, b, c = (jax.tree.map(lambda x: x[:, k], r["recordings"]["world"]) for r in (every, two, compacted))
     frames = int(np.argmax(np.asarray(a.infractions.status) != 0)) + 1
-    assert frames > 1 and a.time.shape[0] >= frames and b.time.shape[0] >= frames
-    jax.tree.map(lambda x, y: np.testing.assert_array_equal(x[:frames], y[:frames]), a, b)
+    assert frames > 1 and min(x.time.shape[0] for x in (a, b, c)) >= frames
+    jax.tree.map(lambda x, y, z: (np.testing.assert_array_equal(x[:frames], y[:frames]),
+                                  np.testing.assert_array_equal(x[:frames], z[:frames])), a, b, c)
     assert float(a.time[frames - 2]) < every["routes"][episode]["end_time_s"] <= float(a.time[frames - 1])
   assert every["recordings"]["batch_index"] == two["recordings"]["batch_index"] == list(record)
