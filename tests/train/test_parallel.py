@@ -1,7 +1,8 @@
 """Two devices: 1 vs 2 devices (shard_map and pmap) give the same losses and parameters; in-loop training shards.
 
 Both run in one subprocess (`two_device_check.py`, with 2 forced host devices)
-that initialises the tiny model once.
+that starts from the tiny parameters of this process (`tiny_state`, written
+to a file), so it compiles no initialiser of its own.
 """
 
 import json
@@ -9,15 +10,21 @@ import os
 import subprocess
 import sys
 
+import flax.serialization
+import jax
 import numpy as np
 import pytest
 
 
 @pytest.fixture(scope="module")
-def two_devices(subprocess_env):
+def two_devices(subprocess_env, tiny_state, tmp_path_factory):
   env = subprocess_env("--xla_force_host_platform_device_count=2")
   script = os.path.join(os.path.dirname(__file__), "two_device_check.py")
-  result = subprocess.run([sys.executable, script, "pretrain", "2"], capture_output=True, text=True, env=env, timeout=1200)
+  state_file = tmp_path_factory.mktemp("two_devices") / "tiny_state.msgpack"
+  state_file.write_bytes(flax.serialization.msgpack_serialize(
+      jax.device_get({"params": tiny_state.params, "rng": tiny_state.rng})))
+  result = subprocess.run([sys.executable, script, "pretrain", "2", str(state_file)], capture_output=True, text=True,
+                          env=env, timeout=1200)
   assert result.returncode == 0, result.stderr[-3000:]
   out = json.loads(result.stdout.strip().splitlines()[-1])
   assert out["devices"] == 2

@@ -1,7 +1,9 @@
 """Run with XLA_FLAGS=--xla_force_host_platform_device_count=2: 1-device vs 2-device updates, and the in-loop iteration on 2.
 
-`python two_device_check.py STAGE STEPS` prints one JSON line with two parts
-(one process, so the tiny model's initialiser is traced and compiled once):
+`python two_device_check.py STAGE STEPS [STATE]` prints one JSON line with
+two parts. STATE is a msgpack file of the tiny preset's initial parameters
+and rng (`{"params", "rng"}`, as `tests/conftest.py::tiny_state` makes them);
+without it this process runs the tiny initialiser itself.
 
 * "update": per mode (shard_map, pmap), the loss curve and the max |param
   difference| to the single-device reference after the same STEPS steps of
@@ -19,7 +21,9 @@
 import json
 import sys
 
+import flax.serialization
 import jax
+import jax.numpy as jnp
 import numpy as np
 import optax
 
@@ -27,7 +31,7 @@ from mfjax.configs import get_config
 from mfjax.synthetic import random_batch
 from mfjax.train import data_mesh, make_update_fn, parallel_update, replicate, shard_batch
 from mfjax.train.driving import DrivingWorld
-from mfjax.train.state import config_initialiser, example_inputs
+from mfjax.train.state import TrainState, config_initialiser, example_inputs
 
 
 def _max_abs(pairs) -> float:
@@ -89,17 +93,21 @@ def in_loop_check(model, state, step) -> dict:
   }
 
 
-def main(stage: str, steps: int) -> None:
+def main(stage: str, steps: int, state_file: str | None = None) -> None:
   config = get_config("tiny")
-  # The initialiser run_training compiles for the tiny preset, on its example batch: the suite's persistent
-  # compilation cache holds it once for this process and the tests' processes.
   model, _, init, _ = config_initialiser(config)
-  state = init(example_inputs(config), jax.random.key(0))
-  sgd_state = state.replace(opt_state=optax.sgd(0.05).init(state.params))
+  if state_file is None:  # the initialiser run_training compiles for the tiny preset, on its example batch
+    state = init(example_inputs(config), jax.random.key(0))
+    params, rng = state.params, state.rng
+  else:  # the test process's tiny_state: no initialiser to trace or compile here
+    with open(state_file, "rb") as f:
+      saved = flax.serialization.msgpack_restore(f.read())
+    params, rng = jax.tree.map(jnp.asarray, saved["params"]), jnp.asarray(saved["rng"])
+  sgd_state = TrainState(params=params, opt_state=optax.sgd(0.05).init(params), step=jnp.zeros((), jnp.int32), rng=rng)
   update, steps_2 = update_check(model, sgd_state, stage, steps)
   print(json.dumps({"devices": jax.device_count(), "update": update,
                     "in_loop": in_loop_check(model, sgd_state, steps_2["shard_map"])}))
 
 
 if __name__ == "__main__":
-  main(sys.argv[1], int(sys.argv[2]))
+  main(sys.argv[1], int(sys.argv[2]), *sys.argv[3:4])
