@@ -1,9 +1,9 @@
 """Bootstrap 95 % intervals for a closed-loop run's scores, paired differences between mask ratios or two models.
 
-    python -m experiments.results_ci results/shipped_cpu_imitation/results.json
+    python -m experiments.results_ci results/cpu_fast_aug_imitation/results.json
     python -m experiments.results_ci RESULTS.json --agent model-run-600 --key rc --baseline 0
     python -m experiments.results_ci NEW.json --agent model-b-900 \
-        --versus results/shipped_cpu_imitation/results.json:model-cpu_imitation-600
+        --versus results/cpu_2026a_imitation/results.json:model-cpu_imitation-600
 
 Reads the per-episode rows of `experiments.closed_loop`'s results.json and,
 for each agent and mask ratio, prints the mean of `--key` (ds, rc or

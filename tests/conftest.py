@@ -18,15 +18,6 @@ TEST_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false --xla_backend_optimizatio
 # Read by XLA when the CPU backend starts, i.e. at the first computation: before any test runs.
 os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
 
-# With MFJAX_TEST_PIN_WORKERS=1, pytest-xdist worker k of n runs on every n-th CPU from the k-th (its XLA thread
-# pool is sized from that affinity), so the workers' compute threads do not share cores.
-_WORKER = os.environ.get("PYTEST_XDIST_WORKER", "")
-if os.environ.get("MFJAX_TEST_PIN_WORKERS") == "1" and _WORKER.startswith("gw") and hasattr(os, "sched_setaffinity"):
-  _cpus = sorted(os.sched_getaffinity(0))
-  _count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
-  if 1 < _count <= len(_cpus):
-    os.sched_setaffinity(0, _cpus[int(_WORKER[2:]) % _count::_count])
-
 import jax  # noqa: E402
 import pytest  # noqa: E402
 

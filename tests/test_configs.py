@@ -35,7 +35,8 @@ def test_paper_preset_has_the_papers_numbers():
   assert abs(c.model.max_depth * c.model.mbt_depth_fractions[1][1] - 30.4) < 0.2
 
 
-def test_cpu_2026a_is_the_preset_of_the_shipped_model():
+def test_the_shipped_models_are_the_cpu_and_cpu_2026a_presets():
+  """The embedded model is the `cpu` preset's; the earlier one (assets/cpu_2026a_imitation) is `cpu_2026a`'s."""
   import json
   import os
 
@@ -43,9 +44,13 @@ def test_cpu_2026a_is_the_preset_of_the_shipped_model():
   from mfjax.train.export import EMBEDDED_MODEL
 
   path = os.path.join(EMBEDDED_MODEL, "config.json")
-  if not os.path.exists(path):
-    pytest.skip("no embedded model in this checkout")
-  shipped, preset = config_from_dict(json.load(open(path))), get_config("cpu_2026a")
+  earlier = os.path.join(os.path.dirname(EMBEDDED_MODEL), "cpu_2026a_imitation", "config.json")
+  if not (os.path.exists(path) and os.path.exists(earlier)):
+    pytest.skip("no embedded models in this checkout")
+  embedded = config_from_dict(json.load(open(path)))
+  assert embedded.model == get_config("cpu").model and embedded.train.augment_mask_ratio == 0.5
+  assert (embedded.camera, embedded.lidar) == (get_config("cpu").camera, get_config("cpu").lidar)
+  shipped, preset = config_from_dict(json.load(open(earlier))), get_config("cpu_2026a")
   # The 4-stage TransFuser fields got cpu-sized values after the export; MaskFuser does not read them.
   transfuser_only = {"deep_stage_widths", "deep_stage_depths", "gpt_image_anchors", "gpt_bev_anchors",
                      "deep_mbt_depth_bins", "join_widths"}

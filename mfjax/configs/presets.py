@@ -75,8 +75,8 @@ CPU = Config(
     rollout=RolloutConfig(world="cpu", num_envs=16, frames_per_iteration=2, replay_capacity=2048, warmup_frames=512),
 )
 
-# The cpu preset until the fast one below (the shipped mfjax/assets/cpu_imitation model
-# was trained with it, and its config.json holds these values): 64x256 image, 128x128 BEV
+# The cpu preset until the fast one below (the earlier embedded model, now
+# mfjax/assets/cpu_2026a_imitation, was trained with it, and its config.json holds these values): 64x256 image, 128x128 BEV
 # at 4 px/m (still 32 m), 16 + 16 = 32 tokens of 128, batch 16. Kept for comparisons
 # (experiments.bench_train runs it beside `cpu`).
 CPU_2026A = Config(
