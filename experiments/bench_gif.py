@@ -54,20 +54,11 @@ def median_cut_gif(path: str, frames, fps: float) -> None:
 
 def draw_frames(repeats: int) -> None:
   """Median ms per top-down frame: one view updated in place vs cleared axes and a new view per frame."""
-  import jax
   import matplotlib.pyplot as plt
 
-  from mfjax.sim.env import DrivingEnv
-  from mfjax.sim.render import TopDownView, figure_to_array, unstack
+  from mfjax.sim.render import TopDownView, expert_drive, figure_to_array
 
-  env = DrivingEnv("cpu", split="eval")
-
-  def body(state, _):
-    state = env.step(state, state.info["expert_action"])
-    return state, (state.pipeline_state, state.info["expert_waypoints"])
-
-  worlds, waypoints = jax.jit(lambda key: jax.lax.scan(body, env.reset(key), None, length=300)[1])(jax.random.key(0))
-  worlds, waypoints = unstack(worlds, 4), np.asarray(waypoints)[::4]
+  env, worlds, waypoints = expert_drive("cpu", steps=300, stride=4)
 
   def in_place(ax):
     view = TopDownView(ax, env.towns, env.config, 40.0)

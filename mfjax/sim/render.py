@@ -191,9 +191,12 @@ def unstack(tree, stride: int = 1) -> list:
   return [jax.tree.map(lambda x: np.asarray(x[i]), tree) for i in range(0, length, stride)]
 
 
-def expert_rollout_gif(path: str, preset: str = "cpu", steps: int = 600, stride: int = 5, seed: int = 0,
-                       split: str = "eval") -> None:
-  """Drives the expert for `steps` steps in one env (one jitted lax.scan) and writes every `stride`-th frame."""
+def expert_drive(preset: str = "cpu", steps: int = 600, stride: int = 5, seed: int = 0, split: str = "eval"):
+  """(env, worlds, waypoints): the expert driving one env for `steps` steps (one jitted lax.scan), every `stride`-th state.
+
+  `worlds` is a list of unbatched WorldStates (numpy leaves), `waypoints` [len(worlds), W, 2] the expert's plan
+  in the ego frame at those states.
+  """
   from mfjax.sim.env import DrivingEnv  # imported here: env imports this package's modules
 
   env = DrivingEnv(preset, split=split)
@@ -208,8 +211,14 @@ def expert_rollout_gif(path: str, preset: str = "cpu", steps: int = 600, stride:
     return jax.lax.scan(body, state, None, length=steps)[1]
 
   worlds, waypoints = run(jax.random.PRNGKey(seed))
-  save_gif(path, env.towns, unstack(worlds, stride), env.config, waypoints=np.asarray(waypoints)[::stride])
+  return env, unstack(worlds, stride), np.asarray(waypoints)[::stride]
 
+
+def expert_rollout_gif(path: str, preset: str = "cpu", steps: int = 600, stride: int = 5, seed: int = 0,
+                       split: str = "eval") -> None:
+  """Drives the expert for `steps` steps in one env (`expert_drive`) and writes every `stride`-th frame."""
+  env, worlds, waypoints = expert_drive(preset, steps, stride, seed, split)
+  save_gif(path, env.towns, worlds, env.config, waypoints=waypoints)
 
 if __name__ == "__main__":
   import argparse

@@ -1,9 +1,9 @@
 """Run with XLA_FLAGS=--xla_force_host_platform_device_count=2: 1-device vs 2-device updates, and the in-loop iteration on 2.
 
-`python two_device_check.py STAGE STEPS [STATE]` prints one JSON line with
+`python two_device_check.py STAGE STEPS STATE` prints one JSON line with
 two parts. STATE is a msgpack file of the tiny preset's initial parameters
-and rng (`{"params", "rng"}`, as `tests/conftest.py::tiny_state` makes them);
-without it this process runs the tiny initialiser itself.
+and rng (`{"params", "rng"}`, written by `tests/train/test_parallel.py` from
+`tests/conftest.py::tiny_state`), so this process compiles no initialiser.
 
 * "update": per mode (shard_map, pmap), the loss curve and the max |param
   difference| to the single-device reference after the same STEPS steps of
@@ -31,7 +31,7 @@ from mfjax.configs import get_config
 from mfjax.synthetic import random_batch
 from mfjax.train import data_mesh, make_update_fn, parallel_update, replicate, shard_batch
 from mfjax.train.driving import DrivingWorld
-from mfjax.train.state import TrainState, config_initialiser, example_inputs
+from mfjax.train.state import TrainState, config_initialiser
 
 
 def _max_abs(pairs) -> float:
@@ -93,16 +93,11 @@ def in_loop_check(model, state, step) -> dict:
   }
 
 
-def main(stage: str, steps: int, state_file: str | None = None) -> None:
-  config = get_config("tiny")
-  model, _, init, _ = config_initialiser(config)
-  if state_file is None:  # the initialiser run_training compiles for the tiny preset, on its example batch
-    state = init(example_inputs(config), jax.random.key(0))
-    params, rng = state.params, state.rng
-  else:  # the test process's tiny_state: no initialiser to trace or compile here
-    with open(state_file, "rb") as f:
-      saved = flax.serialization.msgpack_restore(f.read())
-    params, rng = jax.tree.map(jnp.asarray, saved["params"]), jnp.asarray(saved["rng"])
+def main(stage: str, steps: int, state_file: str) -> None:
+  model = config_initialiser(get_config("tiny"))[0]  # the model run_training builds (program config)
+  with open(state_file, "rb") as f:
+    saved = flax.serialization.msgpack_restore(f.read())
+  params, rng = jax.tree.map(jnp.asarray, saved["params"]), jnp.asarray(saved["rng"])
   sgd_state = TrainState(params=params, opt_state=optax.sgd(0.05).init(params), step=jnp.zeros((), jnp.int32), rng=rng)
   update, steps_2 = update_check(model, sgd_state, stage, steps)
   print(json.dumps({"devices": jax.device_count(), "update": update,
@@ -110,4 +105,4 @@ def main(stage: str, steps: int, state_file: str | None = None) -> None:
 
 
 if __name__ == "__main__":
-  main(sys.argv[1], int(sys.argv[2]), *sys.argv[3:4])
+  main(sys.argv[1], int(sys.argv[2]), sys.argv[3])
