@@ -43,17 +43,15 @@ def table(results: dict, agents: list[str], key: str, baseline: float, level: fl
 
 def versus_table(result: dict, name: str, other: dict, other_name: str, key: str, level: float, resamples: int) -> str:
   """Per mask ratio: both agents' means and mean(result - other) over shared routes, paired."""
-  for field in ("suite", "world"):
-    a, b = result.get(field), other.get(field)
-    if field == "suite":
-      a, b = (a or {}).get("tag"), (b or {}).get("tag")
-      seeds = (result.get("suite") or {}).get("seed"), (other.get("suite") or {}).get("seed")
-      if seeds[0] != seeds[1]:
-        raise ValueError(f"{name} and {other_name} were scored on suites of different seeds {seeds}: not paired")
-    if a != b:
-      raise ValueError(f"{name} and {other_name} differ in {field}: {a!r} vs {b!r}: not paired")
-  if result["repeats"] != other["repeats"]:
-    raise ValueError(f"{name} has {result['repeats']} repeats, {other_name} {other['repeats']}: not paired")
+  def scenario(r):
+    suite = r.get("suite") or {}
+    return {"suite tag": suite.get("tag"), "suite seed": suite.get("seed"), "world": r.get("world"),
+            "repeats": r.get("repeats")}
+
+  mismatch = {k: (v, scenario(other)[k]) for k, v in scenario(result).items() if v != scenario(other)[k]}
+  if mismatch:
+    raise ValueError(f"{name} and {other_name} were not scored on the same episodes: "
+                     + ", ".join(f"{k} {a!r} vs {b!r}" for k, (a, b) in mismatch.items()))
   mine, theirs = per_route(result["routes"], key), per_route(other["routes"], key)
   shared = [r for r in mine if r in theirs]
   if not shared:

@@ -90,4 +90,4 @@ def test_two_models_are_compared_paired_over_their_shared_routes(capsys, tmp_pat
   new.write_text(json.dumps({"model-b": dict(b, suite={"tag": "s@v1", "seed": 1})}))
   with pytest.raises(SystemExit):
     results_ci.main([str(new), "--agent", "model-b", "--versus", f"{old}:model-a"])
-  assert "different seeds" in capsys.readouterr().err
+  assert "suite seed 1 vs 0" in capsys.readouterr().err
