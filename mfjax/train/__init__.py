@@ -31,7 +31,7 @@ from mfjax.train.metrics import MetricsWriter, plot_loss_curves, read_metrics  #
 __all__ += ["Checkpointer", "load_config", "load_run", "MetricsWriter", "plot_loss_curves", "read_metrics", "restore_params", "run_training", "synthetic_batch_fn"]
 
 from mfjax.train.checkpoint import CheckpointMismatchError  # noqa: E402
-from mfjax.train.integrity import IntegrityError  # noqa: E402
+from mfjax.integrity import IntegrityError  # noqa: E402
 from mfjax.train.run_lock import RunLock, RunLockedError  # noqa: E402
 from mfjax.train.stops import NonFiniteError, TrainingInterrupted  # noqa: E402
 

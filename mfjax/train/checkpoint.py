@@ -9,7 +9,7 @@ A run directory holds:
         state/               the TrainState (params, optimizer, step, rng)
         loop/                optional: what else an exact resume needs (the envs,
                              the replay buffer and the rollout rng of in-loop training)
-        sha256.json          checksums of every file of the step (mfjax.train.integrity),
+        sha256.json          checksums of every file of the step (mfjax.integrity),
                              written once the async save has finished
     RUN/broken_checkpoints/  step directories a resume found incomplete, moved aside (never deleted)
 
@@ -52,7 +52,7 @@ import jax
 import orbax.checkpoint as ocp
 
 from mfjax.configs import Config, config_from_dict
-from mfjax.train.integrity import CHECKSUMS, read_checksums, verify_checksums, write_checksums, write_json_atomic
+from mfjax.integrity import CHECKSUMS, read_checksums, verify_checksums, write_checksums, write_json_atomic
 from mfjax.train.run_lock import RunLock
 
 FORMAT = 2  # 1: state/loop only; 2: + the run item and sha256.json

@@ -122,7 +122,7 @@ def one_line_errors(command: Callable[[], object], prog: str) -> int:
   """
   from mfjax.train.checkpoint import CheckpointMismatchError
   from mfjax.train.dataset import DatasetError
-  from mfjax.train.integrity import IntegrityError
+  from mfjax.integrity import IntegrityError
   from mfjax.train.run_lock import RunLockedError
   from mfjax.train.stops import NonFiniteError, TrainingInterrupted
 

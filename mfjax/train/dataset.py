@@ -37,7 +37,7 @@ from typing import Optional
 import numpy as np
 
 from mfjax.configs import Config
-from mfjax.train.integrity import sha256_file, write_json_atomic
+from mfjax.integrity import sha256_file, write_json_atomic
 from mfjax.types import Labels, SensorInput
 
 MANIFEST = "meta.json"

@@ -25,7 +25,7 @@ import numpy as np
 
 from mfjax.configs import Config, config_from_dict
 from mfjax.train.checkpoint import config_to_dict, load_run
-from mfjax.train.integrity import CHECKSUMS, verify_checksums, write_checksums
+from mfjax.integrity import CHECKSUMS, verify_checksums, write_checksums
 
 FILES = ("config.json", "params.msgpack", "meta.json")
 # The cpu-preset model trained by the command in BUILD_NOTES.md, shipped for the closed-loop default run.

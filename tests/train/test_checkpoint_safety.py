@@ -14,7 +14,7 @@ import pytest
 
 from mfjax.configs import get_config
 from mfjax.train.checkpoint import (CheckpointMismatchError, Checkpointer, _restore_params, restore_params, run_info)
-from mfjax.train.integrity import IntegrityError
+from mfjax.integrity import IntegrityError
 from mfjax.train.run_lock import RunLockedError
 
 

@@ -8,7 +8,7 @@ import shutil
 import pytest
 
 from mfjax.train.export import EMBEDDED_MODEL, FILES, load_driving_model
-from mfjax.train.integrity import CHECKSUMS, IntegrityError, verify_checksums
+from mfjax.integrity import CHECKSUMS, IntegrityError, verify_checksums
 
 pytestmark = pytest.mark.skipif(not os.path.exists(os.path.join(EMBEDDED_MODEL, "params.msgpack")),
                                 reason="no embedded model in this checkout")
