@@ -54,9 +54,9 @@ def main(argv=None) -> dict:
   import jax
   import numpy as np
 
+  from mfjax.checkpoints import EMBEDDED_MODEL, load_model
   from mfjax.eval import evaluate, get_suite, model_agent, time_split
   from mfjax.eval.closed_loop import DEFAULT_SLOTS, as_world
-  from mfjax.train.export import EMBEDDED_MODEL, load_model
 
   suite = get_suite(args.suite)
   ratios = [float(x) for x in args.mask_ratios.split(",")]

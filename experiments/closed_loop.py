@@ -87,7 +87,7 @@ def main(argv=None) -> dict:
   from mfjax.eval import ExpertAgent, get_suite, model_agent
   from mfjax.eval.report import run_closed_loop
 
-  from mfjax.train.export import EMBEDDED_MODEL, load_model
+  from mfjax.checkpoints import EMBEDDED_MODEL, load_model
 
   checkpoint = args.checkpoint
   if checkpoint is None and os.path.exists(os.path.join(EMBEDDED_MODEL, "params.msgpack")):
@@ -118,6 +118,6 @@ def main(argv=None) -> dict:
 if __name__ == "__main__":
   import sys
 
-  from mfjax.train.cli import one_line_errors
+  from mfjax.errors import one_line_errors
 
   sys.exit(one_line_errors(main, "python -m experiments.closed_loop"))

@@ -40,8 +40,8 @@ def test_the_shipped_models_are_the_cpu_and_cpu_2026a_presets():
   import json
   import os
 
+  from mfjax.checkpoints import EMBEDDED_MODEL
   from mfjax.configs import config_from_dict
-  from mfjax.train.export import EMBEDDED_MODEL
 
   path = os.path.join(EMBEDDED_MODEL, "config.json")
   earlier = os.path.join(os.path.dirname(EMBEDDED_MODEL), "cpu_2026a_imitation", "config.json")

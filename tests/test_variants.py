@@ -77,8 +77,8 @@ def test_transfuser_at_paper_scale_has_the_reference_stages_fusion_and_size():
 
 
 def test_the_closed_loop_agent_and_export_trace_through_transfuser(tiny_config):
+  from mfjax.checkpoints import driving_params
   from mfjax.eval.agents import model_agent
-  from mfjax.train.export import driving_params
 
   config = get_config("tiny", "transfuser")
   inputs = random_sensor_input(jax.random.key(0), config, 2)

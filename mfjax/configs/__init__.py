@@ -10,7 +10,9 @@ from mfjax.configs.base import (
     OptimizerConfig,
     RolloutConfig,
     TrainConfig,
+    config_differences,
     config_from_dict,
+    config_to_dict,
 )
 from mfjax.configs.overrides import apply_overrides
 from mfjax.configs.presets import PRESETS, VARIANT_ROWS, VARIANTS, get_config
@@ -29,6 +31,8 @@ __all__ = [
     "VARIANTS",
     "VARIANT_ROWS",
     "apply_overrides",
+    "config_differences",
     "config_from_dict",
+    "config_to_dict",
     "get_config",
 ]

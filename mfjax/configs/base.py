@@ -16,8 +16,9 @@ Frames and units used throughout mfjax:
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
-from typing import Literal
+from typing import Literal, Optional
 
 
 class ConfigError(ValueError):
@@ -466,6 +467,28 @@ class Config:
           f"model.max_depth={m.max_depth} reaches beyond the BEV grid",
       )
     return self
+
+
+def config_to_dict(config: Config) -> dict:
+  """A JSON-ready dict of every config field (tuples become lists); `config_from_dict` inverts it."""
+  return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+def config_differences(saved: dict, current: dict, sections: Optional[tuple[str, ...]] = None) -> list[str]:
+  """Dotted names of every field whose value differs between two config dicts (e.g. 'model.vit_layers: 2 -> 3')."""
+  found = []
+
+  def walk(a, b, path):
+    if isinstance(a, dict) and isinstance(b, dict):
+      for key in sorted(set(a) | set(b)):
+        walk(a.get(key), b.get(key), f"{path}.{key}" if path else key)
+    elif a != b:
+      found.append(f"{path}: {a!r} -> {b!r}")
+
+  for key in sorted(set(saved) | set(current)):
+    if sections is None or key in sections:
+      walk(saved.get(key), current.get(key), key)
+  return found
 
 
 def config_from_dict(data: dict) -> Config:

@@ -208,7 +208,7 @@ class ModelAgent:
 
 def model_agent(config: Config, params: Any, controller: ControllerConfig = ControllerConfig(), name: str = "model",
                 damage: str = "patch") -> ModelAgent:
-  """A `ModelAgent` holding `params` (from `mfjax.train.load_run` or `build_model(config).init`)."""
+  """A `ModelAgent` holding `params` (from `mfjax.checkpoints.load_model` or `build_model(config).init`)."""
   return ModelAgent(config=config, controller=controller, name=name, params=params, damage=damage)
 
 

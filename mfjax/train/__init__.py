@@ -24,13 +24,13 @@ __all__ = [
     "stage_masking",
 ]
 
-from mfjax.train.checkpoint import Checkpointer, load_config, load_run, restore_params  # noqa: E402
+from mfjax.train.checkpoint import Checkpointer, restore_params  # noqa: E402
 from mfjax.train.loop import run_training, synthetic_batch_fn  # noqa: E402
 from mfjax.train.metrics import MetricsWriter, plot_loss_curves, read_metrics  # noqa: E402
 
-__all__ += ["Checkpointer", "load_config", "load_run", "MetricsWriter", "plot_loss_curves", "read_metrics", "restore_params", "run_training", "synthetic_batch_fn"]
+__all__ += ["Checkpointer", "MetricsWriter", "plot_loss_curves", "read_metrics", "restore_params", "run_training", "synthetic_batch_fn"]
 
-from mfjax.train.checkpoint import CheckpointMismatchError  # noqa: E402
+from mfjax.checkpoints import CheckpointMismatchError  # noqa: E402
 from mfjax.integrity import IntegrityError  # noqa: E402
 from mfjax.train.run_lock import RunLock, RunLockedError  # noqa: E402
 from mfjax.train.stops import NonFiniteError, TrainingInterrupted  # noqa: E402

@@ -9,7 +9,7 @@ A run directory holds:
         state/               the TrainState (params, optimizer, step, rng)
         loop/                optional: what else an exact resume needs (the envs,
                              the replay buffer and the rollout rng of in-loop training)
-        sha256.json          checksums of every file of the step (mfjax.integrity),
+        sha256.json          checksums of every file of the step (`mfjax.integrity`),
                              written once the async save has finished
     RUN/broken_checkpoints/  step directories a resume found incomplete, moved aside (never deleted)
 
@@ -31,16 +31,15 @@ Rules:
     with the config from RUN/config.json and a warning that they carry no
     checksums.
 
-`load_run(run_dir)` gives a run's config and params without building its
-optimizer or loop (for evaluation and `--init_from`); it reads only the
-params of the `state` item (orbax's partial restore), so it also loads runs
-whose optimizer state has another tree, which `--resume` refuses.
+Reading a run needs no training code: `mfjax.checkpoints` finds its steps,
+its config and its params (`load_run` for evaluation; `restore_params` here,
+for `--init_from`, calls its `read_params`). Both read only the params of the
+`state` item (orbax's partial restore), so they also load runs whose
+optimizer state has another tree, which `--resume` refuses.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 import json
 import os
 import shutil
@@ -51,110 +50,16 @@ from typing import Any, Optional
 import jax
 import orbax.checkpoint as ocp
 
-from mfjax.configs import Config, config_from_dict
-from mfjax.integrity import CHECKSUMS, read_checksums, verify_checksums, write_checksums, write_json_atomic
+from mfjax.checkpoints import (RUN_ITEM, CheckpointMismatchError, checkpoint_steps, latest_complete_step, read_params,
+                               read_run_item, run_info, verify_step)
+from mfjax.configs import Config, config_differences, config_to_dict
+from mfjax.integrity import write_checksums, write_json_atomic
 from mfjax.train.run_lock import RunLock
 
 FORMAT = 2  # 1: state/loop only; 2: + the run item and sha256.json
-RUN_ITEM = "run"
 # Fields a resumed run may change: they decide when to log and save, not what is computed.
 RESUMABLE_FIELDS = ("train.log_every", "train.checkpoint_every", "train.keep_checkpoints")
 MODEL_SECTIONS = ("camera", "lidar", "model")  # the sections that decide the parameter tree
-
-
-class CheckpointMismatchError(ValueError):
-  """A checkpoint belongs to another config or stage than the one asked for; the message names the fields."""
-
-
-def config_to_dict(config: Config) -> dict:
-  """A JSON-ready dict of every config field (tuples become lists)."""
-  return json.loads(json.dumps(dataclasses.asdict(config)))
-
-
-def config_differences(saved: dict, current: dict, sections: Optional[tuple[str, ...]] = None) -> list[str]:
-  """Dotted names of every field whose value differs between two config dicts (e.g. 'model.vit_layers: 2 -> 3')."""
-  found = []
-
-  def walk(a, b, path):
-    if isinstance(a, dict) and isinstance(b, dict):
-      for key in sorted(set(a) | set(b)):
-        walk(a.get(key), b.get(key), f"{path}.{key}" if path else key)
-    elif a != b:
-      found.append(f"{path}: {a!r} -> {b!r}")
-
-  for key in sorted(set(saved) | set(current)):
-    if sections is None or key in sections:
-      walk(saved.get(key), current.get(key), key)
-  return found
-
-
-def _step_dirs(directory: str) -> list[int]:
-  if not os.path.isdir(directory):
-    return []
-  return sorted(int(name) for name in os.listdir(directory) if name.isdigit())
-
-
-def step_problem(step_dir: str) -> Optional[str]:
-  """Why a step directory cannot be used (a short phrase), or None when it is complete."""
-  if not os.path.isfile(os.path.join(step_dir, "_CHECKPOINT_METADATA")):
-    return "orbax never finalised it (no _CHECKPOINT_METADATA)"
-  if not os.path.isdir(os.path.join(step_dir, "state")):
-    return "it has no state/ item"
-  if not os.path.isdir(os.path.join(step_dir, RUN_ITEM)):
-    return None  # format 1: nothing more to check
-  sums = read_checksums(step_dir)
-  if sums is None:
-    return f"it has no {CHECKSUMS} (the save did not finish)"
-  missing = [name for name in sums if not os.path.isfile(os.path.join(step_dir, name))]
-  if missing:
-    return f"{len(missing)} file(s) listed in {CHECKSUMS} are missing, e.g. {missing[0]}"
-  return None
-
-
-def latest_complete_step(directory: str, step: Optional[int] = None) -> tuple[Optional[int], list[tuple[int, str]]]:
-  """(the newest complete step, or `step` if given and complete; [(newer broken step, why)]).
-
-  A requested `step` that is absent or incomplete raises FileNotFoundError naming it.
-  """
-  if step is not None:
-    problem = "it does not exist" if step not in _step_dirs(directory) else step_problem(os.path.join(directory, str(step)))
-    if problem:
-      raise FileNotFoundError(f"checkpoint {os.path.join(directory, str(step))} cannot be used: {problem}")
-    return step, []
-  broken = []
-  for candidate in reversed(_step_dirs(directory)):
-    problem = step_problem(os.path.join(directory, str(candidate)))
-    if problem is None:
-      return candidate, broken
-    broken.append((candidate, problem))
-  return None, broken
-
-
-def _warn_broken(directory: str, broken: list[tuple[int, str]], using: Optional[int]) -> None:
-  for step, why in broken:
-    warnings.warn(f"skipping incomplete checkpoint {os.path.join(directory, str(step))}: {why}; "
-                  + (f"using step {using}" if using is not None else "no complete step is left"), stacklevel=3)
-
-
-def _read_run_item(directory: str, step: int) -> Optional[dict]:
-  """The `run` item ({'format', 'config', 'stage'}) of a step, or None for a format-1 step."""
-  step_dir = os.path.join(directory, str(step))
-  if not os.path.isdir(os.path.join(step_dir, RUN_ITEM)):
-    return None
-  manager = _read_only_manager(os.path.dirname(directory))
-  try:
-    return manager.restore(step, args=ocp.args.Composite(**{RUN_ITEM: ocp.args.JsonRestore()}))[RUN_ITEM]
-  finally:
-    manager.close()
-
-
-def _verify(directory: str, step: int, items: tuple[str, ...]) -> None:
-  step_dir = os.path.join(directory, str(step))
-  if read_checksums(step_dir) is None:
-    warnings.warn(f"{step_dir} was written without checksums (mfjax checkpoint format 1): loading it unverified",
-                  stacklevel=3)
-    return
-  verify_checksums(step_dir, items)
 
 
 class Checkpointer:
@@ -183,7 +88,7 @@ class Checkpointer:
   def _open(self, resume: bool, async_save: bool) -> None:
     config_path = os.path.join(self.run_dir, "config.json")
     current = config_to_dict(self.config)
-    if _step_dirs(self.directory) and not resume:
+    if checkpoint_steps(self.directory) and not resume:
       raise FileExistsError(
           f"{self.directory} already holds checkpoints; pass --resume to continue that run or choose another --out_dir")
     self.resume_step = None
@@ -195,7 +100,7 @@ class Checkpointer:
         shutil.move(os.path.join(self.directory, str(bad)), aside)
         warnings.warn(f"--resume: checkpoint step {bad} is incomplete ({why}); moved it to {aside}"
                       + (f" and resuming from step {step}" if step is not None else ""), stacklevel=3)
-      run = _read_run_item(self.directory, step) if step is not None else None
+      run = read_run_item(self.directory, step) if step is not None else None
       if run is not None:
         saved, where = run["config"], f"checkpoint step {step}"
       elif os.path.exists(config_path):
@@ -267,7 +172,7 @@ class Checkpointer:
     items = {"state": ocp.args.StandardRestore(_abstract(abstract_state))}
     if abstract_loop is not None:
       items["loop"] = ocp.args.StandardRestore(_abstract(abstract_loop))
-    _verify(self.directory, step, tuple(items))
+    verify_step(self.directory, step, tuple(items))
     try:
       restored = self.manager.restore(step, args=ocp.args.Composite(**items))
     except ValueError as error:
@@ -296,42 +201,6 @@ def _abstract(tree: Any) -> Any:
   return jax.tree.map(ocp.utils.to_shape_dtype_struct, tree)
 
 
-def _read_only_manager(run_dir: str) -> ocp.CheckpointManager:
-  directory = os.path.join(os.path.abspath(run_dir), "checkpoints")
-  if not os.path.isdir(directory):
-    raise FileNotFoundError(f"{run_dir} holds no checkpoints/ directory (expected a training run directory)")
-  return ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(read_only=True))
-
-
-def run_info(run_dir: str, step: Optional[int] = None) -> tuple[Config, Optional[str], int]:
-  """(config, stage, step) of a run's checkpoint at `step` (None: the latest complete one), read from the step.
-
-  The step's stored config must agree with RUN/config.json when both exist
-  (CheckpointMismatchError naming every differing field). Format-1 steps have
-  no stored config or stage: RUN/config.json and None.
-  """
-  directory = os.path.join(os.path.abspath(run_dir), "checkpoints")
-  if not os.path.isdir(directory):
-    raise FileNotFoundError(f"{run_dir} holds no checkpoints/ directory (expected a training run directory)")
-  chosen, broken = latest_complete_step(directory, step)
-  _warn_broken(directory, broken, chosen)
-  if chosen is None:
-    raise FileNotFoundError(f"no complete checkpoint in {directory}")
-  run = _read_run_item(directory, chosen)
-  config_path = os.path.join(os.path.abspath(run_dir), "config.json")
-  if run is None:
-    return load_config(run_dir), None, chosen
-  if os.path.exists(config_path):
-    with open(config_path) as f:
-      on_disk = json.load(f)
-    changed = config_differences(run["config"], on_disk)
-    if changed:
-      raise CheckpointMismatchError(
-          f"{config_path} describes another run than checkpoint step {chosen}: {'; '.join(changed)} "
-          "(checkpoint value -> config.json value)")
-  return config_from_dict(run["config"]), run.get("stage"), chosen
-
-
 def check_init_from(run_dir: str, config: Config, step: Optional[int] = None) -> None:
   """Raises CheckpointMismatchError naming every camera/lidar/model field in which run_dir's network differs."""
   saved, _, _ = run_info(run_dir, step)
@@ -339,32 +208,6 @@ def check_init_from(run_dir: str, config: Config, step: Optional[int] = None) ->
   if changed:
     raise CheckpointMismatchError(
         f"--init_from {run_dir}: its network differs from this run's in: {'; '.join(changed)} (saved -> this run)")
-
-
-def _restore_params(run_dir: str, abstract_params: Any, step: Optional[int]) -> tuple[Any, int]:
-  """The verified params of a run's checkpoint at `step` (None: the latest complete one), and that step.
-
-  Only the params are read (orbax's partial restore of the `state` item), so
-  a run whose optimizer state has another structure (saved by an earlier
-  mfjax, or with another optimizer) still loads for evaluation and init_from.
-  """
-  directory = os.path.join(os.path.abspath(run_dir), "checkpoints")
-  chosen, broken = latest_complete_step(directory, step)
-  _warn_broken(directory, broken, chosen)
-  if chosen is None:
-    raise FileNotFoundError(f"no complete checkpoint in {directory}")
-  _verify(directory, chosen, ("state",))
-  device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-  target = {"params": jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), abstract_params)}
-  restore_args = jax.tree.map(lambda x: ocp.ArrayRestoreArgs(sharding=x.sharding, global_shape=x.shape, dtype=x.dtype),
-                              target)
-  manager = _read_only_manager(run_dir)
-  try:
-    restored = manager.restore(chosen, args=ocp.args.Composite(
-        state=ocp.args.PyTreeRestore(target, restore_args=restore_args, partial_restore=True)))
-  finally:
-    manager.close()
-  return restored["state"]["params"], int(chosen)
 
 
 def restore_params(run_dir: str, abstract_params: Any, step: Optional[int] = None, config: Optional[Config] = None) -> Any:
@@ -376,30 +219,4 @@ def restore_params(run_dir: str, abstract_params: Any, step: Optional[int] = Non
   """
   if config is not None:
     check_init_from(run_dir, config, step)
-  return _restore_params(run_dir, abstract_params, step)[0]
-
-
-def load_config(run_dir: str) -> Config:
-  """The Config saved beside a run's checkpoints (RUN/config.json)."""
-  path = os.path.join(os.path.abspath(run_dir), "config.json")
-  if not os.path.exists(path):
-    raise FileNotFoundError(f"{path} not found: {run_dir} is not a training run directory")
-  with open(path) as f:
-    return config_from_dict(json.load(f))
-
-
-def load_run(run_dir: str, step: Optional[int] = None) -> tuple[Config, Any, int]:
-  """(config, params, step) of a saved run, e.g. to evaluate it; step None = the latest complete checkpoint."""
-  config, _, step = run_info(run_dir, step)
-  params, step = _restore_params(run_dir, _abstract_train_state(config).params, step)
-  return config, params, step
-
-
-@functools.lru_cache(maxsize=8)
-def _abstract_train_state(config: Config) -> Any:
-  """The shapes and dtypes of a run's TrainState (traced once per config in a process)."""
-  from mfjax.synthetic import random_batch
-  from mfjax.train.state import config_initialiser
-
-  init = config_initialiser(config)[2]
-  return jax.eval_shape(lambda: init(random_batch(jax.random.key(0), config, 1)[0], jax.random.key(0)))
+  return read_params(run_dir, abstract_params, step)[0]

@@ -21,12 +21,11 @@ from __future__ import annotations
 
 import argparse
 import os
+from collections.abc import Callable
 from typing import Optional, Sequence
 
-import sys
-from collections.abc import Callable
-
-from mfjax.configs import PRESETS, VARIANTS, ConfigError, get_config
+from mfjax import errors
+from mfjax.configs import PRESETS, VARIANTS, get_config
 from mfjax.train.step import Stage
 
 STAGE_TEXT = {
@@ -100,42 +99,17 @@ def main(stage: Stage, argv: Optional[Sequence[str]] = None, prog: Optional[str]
   return out_dir
 
 
-def exit_code(error: BaseException) -> int:
-  """The process exit code of an error that ends a command (see the module docstring)."""
-  from mfjax.train.stops import NonFiniteError, TrainingInterrupted
-
-  if isinstance(error, TrainingInterrupted):
-    return error.exit_code
-  if isinstance(error, KeyboardInterrupt):
-    return 130
-  if isinstance(error, NonFiniteError):
-    return NonFiniteError.exit_code
-  if isinstance(error, ConfigError):
-    return 2
-  return 1
-
-
 def one_line_errors(command: Callable[[], object], prog: str) -> int:
-  """Runs `command()`; the errors a user can cause print one line on stderr and give an exit code, not a traceback.
+  """Runs `command()`; the errors a user can cause, training's included, print one line and give an exit code.
 
-  Other exceptions (bugs) keep their traceback.
+  See `mfjax.errors.one_line_errors`; other exceptions (bugs) keep their traceback.
   """
-  from mfjax.train.checkpoint import CheckpointMismatchError
   from mfjax.train.dataset import DatasetError
-  from mfjax.integrity import IntegrityError
   from mfjax.train.run_lock import RunLockedError
   from mfjax.train.stops import NonFiniteError, TrainingInterrupted
 
-  expected = (ConfigError, CheckpointMismatchError, DatasetError, IntegrityError, RunLockedError, NonFiniteError,
-              TrainingInterrupted, FileNotFoundError, FileExistsError, KeyboardInterrupt)
-  try:
-    command()
-  except expected as error:
-    text = str(error).splitlines()[0] if str(error) else type(error).__name__
-    kind = "stopped" if isinstance(error, (TrainingInterrupted, KeyboardInterrupt)) else "error"
-    print(f"{prog}: {kind}: {text}", file=sys.stderr)
-    return exit_code(error)
-  return 0
+  return errors.one_line_errors(command, prog, expected=(DatasetError, RunLockedError, NonFiniteError, TrainingInterrupted),
+                                stopped=(TrainingInterrupted,))
 
 
 def run(stage: Stage, argv: Optional[Sequence[str]] = None, prog: Optional[str] = None) -> int:

@@ -142,7 +142,7 @@ class _Programs:
   runs, a run of another length, offline and in-loop runs, tests) reuses
   their traces and compiled executables instead of tracing, lowering and
   compiling everything again. The initialiser is shared by both stages of a
-  config and with `load_run` (`config_initialiser`).
+  config (`config_initialiser`).
   """
 
   def __init__(self, config: Config, stage: Stage):

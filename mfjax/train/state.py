@@ -119,8 +119,8 @@ def config_initialiser(config: Config) -> tuple[Any, optax.GradientTransformatio
   per program config in a process (the update is built from them). The two
   functions run the jitted initialiser of `initialiser_config(config)`,
   shared in a process by every config with the same camera, lidar, model and
-  optimizer sections (training runs of any length, stage or objective, and
-  `load_run`), and place the decay of `config.train.steps` in the optimizer
+  optimizer sections (training runs of any length, stage or objective),
+  and place the decay of `config.train.steps` in the optimizer
   state they return.
   """
   model, optimizer = _model_and_optimizer(program_config(config))

@@ -12,9 +12,10 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from mfjax.configs import get_config
-from mfjax.train.checkpoint import (CheckpointMismatchError, Checkpointer, _restore_params, restore_params, run_info)
+from mfjax.checkpoints import CheckpointMismatchError, read_params, run_info
+from mfjax.configs import config_to_dict, get_config
 from mfjax.integrity import IntegrityError
+from mfjax.train.checkpoint import Checkpointer, restore_params
 from mfjax.train.run_lock import RunLockedError
 
 
@@ -91,7 +92,7 @@ def test_flipped_bytes_in_any_saved_file_fail_naming_the_file(config, tmp_path):
   data[10:60] = bytes(255 - b for b in data[10:60])  # 50 flipped bytes, same length
   target.write_bytes(bytes(data))
   with pytest.raises(IntegrityError, match=f"{target.name} is corrupted"):
-    _restore_params(str(tmp_path), _state()["params"], None)
+    read_params(str(tmp_path), _state()["params"], None)
   with pytest.raises(IntegrityError, match=f"{target.name} is corrupted"):
     Checkpointer(str(tmp_path), config, resume=True, stage="pretrain").restore(_state())
 
@@ -101,12 +102,12 @@ def test_a_half_written_step_falls_back_to_the_latest_complete_one(config, tmp_p
   os.remove(tmp_path / "checkpoints" / "4" / "sha256.json")  # as if killed before the save finished
   os.makedirs(tmp_path / "checkpoints" / "6" / "state")  # a bare directory with a plain step name
   with pytest.warns(UserWarning) as caught:
-    params, step = _restore_params(str(tmp_path), _state()["params"], None)
+    params, step = read_params(str(tmp_path), _state()["params"], None)
   assert step == 2 and float(params["w"][0, 0]) == 2.0
   text = " ".join(str(w.message) for w in caught)
   assert "checkpoints/6" in text and "checkpoints/4" in text and "sha256.json" in text
   with pytest.raises(FileNotFoundError, match="checkpoints/4 cannot be used"):
-    _restore_params(str(tmp_path), _state()["params"], 4)
+    read_params(str(tmp_path), _state()["params"], 4)
   with pytest.warns(UserWarning, match="moved it to"):
     resumed = Checkpointer(str(tmp_path), config, resume=True, stage="pretrain")
   assert resumed.resume_step == 2 and sorted(os.listdir(tmp_path / "checkpoints")) == ["2"]
@@ -127,12 +128,10 @@ def test_checkpoints_of_the_first_format_still_load_with_a_warning(config, tmp_p
   manager = ocp.CheckpointManager(str(tmp_path / "checkpoints"), options=ocp.CheckpointManagerOptions(create=True))
   manager.save(3, args=ocp.args.Composite(state=ocp.args.StandardSave(_state(3.0))), force=True)
   manager.close()
-  from mfjax.train.checkpoint import config_to_dict
-
   (tmp_path / "config.json").write_text(json.dumps(config_to_dict(config)))
   assert run_info(str(tmp_path)) == (config, None, 3)
   with pytest.warns(UserWarning, match="without checksums"):
-    params, step = _restore_params(str(tmp_path), _state()["params"], None)
+    params, step = read_params(str(tmp_path), _state()["params"], None)
   assert step == 3 and float(params["w"][0, 0]) == 3.0
 
 
@@ -142,7 +141,7 @@ def test_params_load_from_a_state_of_another_tree_but_resuming_it_is_refused(con
   checkpointer = Checkpointer(str(tmp_path), config, stage="pretrain")
   checkpointer.save(2, older, force=True)
   checkpointer.close()
-  params, step = _restore_params(str(tmp_path), _state()["params"], None)
+  params, step = read_params(str(tmp_path), _state()["params"], None)
   assert step == 2 and float(params["w"][0, 0]) == 5.0 and set(params) == {"w", "b"}
   np.testing.assert_array_equal(restore_params(str(tmp_path), _state()["params"], config=config)["b"], np.arange(3.0))
   resumed = Checkpointer(str(tmp_path), config, resume=True, stage="pretrain")

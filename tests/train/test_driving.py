@@ -13,9 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from mfjax.checkpoints import load_run
 from mfjax.configs import ConfigError, get_config
 from mfjax.models import MaskFuser
-from mfjax.train import load_run, program_config, read_metrics, run_training
+from mfjax.train import program_config, read_metrics, run_training
 from mfjax.train.cli import main
 from mfjax.train.driving import DrivingWorld
 from mfjax.train.loop import _programs

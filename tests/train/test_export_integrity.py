@@ -7,7 +7,7 @@ import shutil
 
 import pytest
 
-from mfjax.train.export import EMBEDDED_MODEL, FILES, load_driving_model
+from mfjax.checkpoints import EMBEDDED_MODEL, MODEL_FILES, load_driving_model
 from mfjax.integrity import CHECKSUMS, IntegrityError, verify_checksums
 
 pytestmark = pytest.mark.skipif(not os.path.exists(os.path.join(EMBEDDED_MODEL, "params.msgpack")),
@@ -16,10 +16,10 @@ pytestmark = pytest.mark.skipif(not os.path.exists(os.path.join(EMBEDDED_MODEL, 
 
 def test_the_embedded_model_matches_its_checksum_file():
   sums = json.loads(open(os.path.join(EMBEDDED_MODEL, CHECKSUMS)).read())["sha256"]
-  assert sorted(sums) == sorted(FILES)
+  assert sorted(sums) == sorted(MODEL_FILES)
   for name, digest in sums.items():  # an independent recount, whole-file hashlib
     assert hashlib.sha256(open(os.path.join(EMBEDDED_MODEL, name), "rb").read()).hexdigest() == digest
-  assert verify_checksums(EMBEDDED_MODEL) == len(FILES)
+  assert verify_checksums(EMBEDDED_MODEL) == len(MODEL_FILES)
 
 
 def test_garbled_bytes_of_the_same_length_are_refused_naming_the_file(tmp_path):
