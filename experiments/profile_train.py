@@ -50,7 +50,7 @@ MODULE_PARTS = {
     "depth_head": "image heads", "semantic_head": "image heads",
     "bev_decoder": "BEV heads", "bev_head": "BEV heads", "detection_head": "BEV heads",
 }
-SOURCE_PARTS = (("mfjax/losses", "losses"), ("mfjax/models/detection", "losses"), ("optax", "optimizer"),
+SOURCE_PARTS = (("mfjax/losses", "losses"), ("mfjax/encodings/centernet", "losses"), ("optax", "optimizer"),
                 ("mfjax/train/step", "step"), ("mfjax/layers/masking", "masking"))
 NOT_KERNELS = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "after-all", "partition-id",
                "replica-id"}

@@ -27,7 +27,8 @@ import numpy as np
 import optax
 
 from mfjax.configs import Config
-from mfjax.models import build_model, num_tokens, polar_grids, token_grids
+from mfjax.encodings import num_tokens, token_grids
+from mfjax.models import build_model, polar_grids
 from mfjax.objective import objective
 from mfjax.synthetic import random_batch
 from mfjax.train.optimizer import make_optimizer

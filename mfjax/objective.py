@@ -15,9 +15,10 @@ from typing import Any, Optional
 
 import jax
 
+from mfjax.encodings import token_grids
 from mfjax.losses import total_loss
 from mfjax.models.factory import Model
-from mfjax.models.maskfuser import reconstruction_targets, token_grids, token_reconstruction_targets
+from mfjax.models.maskfuser import reconstruction_targets, token_reconstruction_targets
 from mfjax.types import Labels, SensorInput
 
 

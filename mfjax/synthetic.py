@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from mfjax.configs import Config
-from mfjax.models.detection import draw_centernet_targets
+from mfjax.encodings import draw_centernet_targets
 from mfjax.types import Labels, SensorInput
 
 MAX_BOXES = 8

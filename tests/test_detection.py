@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mfjax.configs import get_config
-from mfjax.models.detection import (
+from mfjax.encodings.centernet import (
     bin_to_yaw,
     decode_detections,
     draw_centernet_targets,

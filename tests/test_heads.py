@@ -41,7 +41,7 @@ def test_paper_shapes():
   assert det["box_regression"].shape == (2, 64, 64, 5)
 
   joint = jax.ShapeDtypeStruct((2, 5 * 22 + 8 * 8, m.token_dim), jnp.float32)
-  recon, _ = _shapes(ReconstructionHead(m.decoder_dim, (8 * m.patch_size) ** 2 * 3), joint)
+  recon, _ = _shapes(ReconstructionHead(m.decoder_dim, m.token_px ** 2 * 3), joint)
   assert recon.shape == (2, 174, 3072)
   gru = WaypointGRU(m.num_waypoints, m.waypoint_hidden, m.waypoint_token_dim)
   waypoints, variables = _shapes(gru, joint, jax.ShapeDtypeStruct((2, 2), jnp.float32))

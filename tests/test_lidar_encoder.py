@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from mfjax.configs import get_config
+from mfjax.encodings import bev_histogram
 from mfjax.geometry.bev import cell_centers
-from mfjax.models.lidar_encoder import LidarEncoder, PointPillars, bev_histogram
+from mfjax.models.lidar_encoder import LidarEncoder, PointPillars
 
 TINY = get_config("tiny").lidar  # 64 x 64 cells of 0.5 m, R = 32 m
 

@@ -8,8 +8,9 @@ import optax
 import pytest
 
 from mfjax.configs import get_config
+from mfjax.encodings import num_tokens
 from mfjax.layers import MaskedViT, MBTAttention, PositionSegmentEmbedding, stage_polar_grid
-from mfjax.models import MaskFuser, num_tokens
+from mfjax.models import MaskFuser
 from mfjax.objective import objective
 from mfjax.synthetic import random_batch, random_sensor_input
 from mfjax.train.state import config_initialiser, example_inputs

@@ -1,6 +1,7 @@
 """Configs: frozen dataclasses, the `paper` / `cpu` / `tiny` presets, overrides."""
 
 from mfjax.configs.base import (
+    TRUNK_STRIDE,
     CameraConfig,
     Config,
     ConfigError,
@@ -27,6 +28,7 @@ __all__ = [
     "OptimizerConfig",
     "PRESETS",
     "RolloutConfig",
+    "TRUNK_STRIDE",
     "TrainConfig",
     "VARIANTS",
     "VARIANT_ROWS",

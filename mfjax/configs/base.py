@@ -21,6 +21,9 @@ import math
 from typing import Literal, Optional
 
 
+TRUNK_STRIDE = 8  # px (camera) or cells (LiDAR BEV) per trunk feature cell: MaskFuser's stem and two stride-2 stages
+
+
 class ConfigError(ValueError):
   """A config field has a value that cannot work; the message names it."""
 
@@ -188,6 +191,11 @@ class ModelConfig:
   num_bev_classes: int = 3
   num_yaw_bins: int = 12
   dtype: Literal["float32", "bfloat16"] = "float32"  # compute dtype; params stay float32
+
+  @property
+  def token_px(self) -> int:
+    """Side of one token's patch in camera px or LiDAR BEV cells: TRUNK_STRIDE * patch_size (paper: 32)."""
+    return TRUNK_STRIDE * self.patch_size
 
   def validate(self) -> None:
     _check(self.modalities in ("camera_lidar", "camera"), f"model.modalities must be 'camera_lidar' or 'camera', got {self.modalities!r}")
@@ -422,7 +430,7 @@ class Config:
     _check(self.train.augment_damage != "token" or (m.architecture == "maskfuser" and m.late_fusion != "cnn"),
            f"train.augment_damage='token' masks joint tokens, which model.architecture={m.architecture!r} with "
            f"model.late_fusion={m.late_fusion!r} does not have; use a sensor damage mode such as 'patch'")
-    token_px = 8 * m.patch_size  # trunk stride 8, then patch_size cells
+    token_px = m.token_px
     _check(
         cam.height % token_px == 0 and cam.width % token_px == 0,
         f"camera {cam.height}x{cam.width} must be divisible by 8*model.patch_size={token_px}",

@@ -23,7 +23,7 @@ is a dict of [B, ...] arrays for GIFs; an agent without a network returns {}.
   `transfuser`, `latent_transfuser` and `image_only`. On each decision (every 2nd frame, TransFuser's
   action repeat) it applies its damage mode (`mfjax.sensors.damage.DAMAGE_MODES`,
   static: one per agent, so one per evaluation) in episode mode at the
-  route's mask ratio (`sensing.route_damage`, patch side 8 * model.patch_size,
+  route's mask ratio (`sensing.route_damage`, patch side model.token_px,
   key from the route's key): blanked camera / BEV patches and the LiDAR
   points inside them, a dropped sensor, or, for 'token' (token models only),
   MAE masking of the joint tokens. It then runs
@@ -169,7 +169,7 @@ class ModelAgent:
 
   @property
   def patch_px(self) -> int:
-    return 8 * self.config.model.patch_size
+    return self.config.model.token_px
 
   def init(self, rng: jax.Array, mask_ratio: jax.Array) -> ModelAgentState:
     """rng: [2] uint32 route key; mask_ratio: [] in [0, 1]."""

@@ -64,7 +64,7 @@ def route_damage(keys: jax.Array, inputs, ratios: jax.Array, damage: str, config
     bev_mask [B, S / p, S / p], token_keep [B, N] bool or None).
   """
   check_damage(damage)
-  damaged, image_mask, bev_mask = damage_inputs(keys, inputs, ratios, 8 * config.model.patch_size, config.lidar, damage,
+  damaged, image_mask, bev_mask = damage_inputs(keys, inputs, ratios, config.model.token_px, config.lidar, damage,
                                                 mode="episode")
   keep = None
   if damage in TOKEN_MODES:

@@ -4,16 +4,17 @@
   TransFuser, target_point_bev      TransFuser 2022 and its per-stage-fusion relatives (transfuser.py)
   build_model, parameter_count, variant_table   the network of a config, its size, every row (factory.py)
   Stem, RegNetStage, RegNetTrunk    CNN trunk pieces (backbone.py)
-  LidarEncoder, PointPillars, bev_histogram   LiDAR input encoders (lidar_encoder.py)
+  LidarEncoder, PointPillars        LiDAR input encoders (lidar_encoder.py)
   PerceptionDecoder, CenterNetHead, ReconstructionHead, WaypointGRU, JoinGRU   heads (heads.py)
-  draw_centernet_targets, decode_detections   CenterNet targets and decoding (detection.py)
+
+The encodings the sensors share with the network (the LiDAR histogram,
+CenterNet targets and decoding, token grids) are `mfjax.encodings`.
 """
 
 from mfjax.models.backbone import RegNetStage, RegNetTrunk, Stem
-from mfjax.models.detection import decode_detections, draw_centernet_targets
 from mfjax.models.heads import CenterNetHead, JoinGRU, PerceptionDecoder, ReconstructionHead, WaypointGRU
-from mfjax.models.lidar_encoder import LidarEncoder, PointPillars, bev_histogram
-from mfjax.models.maskfuser import MaskFuser, check_inputs, num_tokens, polar_grids, reconstruction_targets, token_grids
+from mfjax.models.lidar_encoder import LidarEncoder, PointPillars
+from mfjax.models.maskfuser import MaskFuser, check_inputs, polar_grids, reconstruction_targets
 from mfjax.models.transfuser import TransFuser, target_point_bev
 from mfjax.models.factory import ARCHITECTURES, Model, build_model, parameter_count, variant_table
 
@@ -32,16 +33,11 @@ __all__ = [
     "Stem",
     "TransFuser",
     "WaypointGRU",
-    "bev_histogram",
     "build_model",
     "check_inputs",
-    "decode_detections",
-    "draw_centernet_targets",
-    "num_tokens",
     "parameter_count",
     "polar_grids",
     "reconstruction_targets",
     "target_point_bev",
-    "token_grids",
     "variant_table",
 ]

@@ -94,7 +94,7 @@ class CenterNetHead(nn.Module):
     yaw_class: [B, s, s, num_yaw_bins] logits;
     box_regression: [B, s, s, 5] = length, width (m), centre offset
       (row, column; cells in [0, 1)), yaw residual (rad) -- see
-      `mfjax.models.detection`.
+      `mfjax.encodings.centernet`.
   """
 
   channels: int = 64  # width of the 3x3 conv of each branch
@@ -131,7 +131,7 @@ class ReconstructionHead(nn.Module):
   """Per-token MLP (Dense -> GELU -> Dense) from decoder tokens to raw sensor patches.
 
   tokens [B, N, D] -> [B, N, out_dim] float32, where out_dim is the flattened
-  patch length ((8 * patch_size)^2 * 3 for camera tokens, * 2 for LiDAR
+  patch length (model.token_px^2 * 3 for camera tokens, * 2 for LiDAR
   histogram tokens), in `mfjax.layers.patches.patchify` order.
   """
 

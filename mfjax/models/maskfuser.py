@@ -39,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mfjax.configs import Config
+from mfjax.encodings.tokens import num_tokens, token_grids
 from mfjax.layers import polar as polar_ops
 from mfjax.layers.mbt import MBTAttention
 from mfjax.layers.patches import patchify
@@ -50,21 +51,6 @@ from mfjax.models.backbone import RegNetStage, Stem, stage_kwargs
 from mfjax.models.heads import CenterNetHead, PerceptionDecoder, ReconstructionHead, WaypointGRU
 from mfjax.models.lidar_encoder import LidarEncoder
 from mfjax.types import Predictions, SensorInput
-
-TRUNK_STRIDE = 8  # stem 2 x stage1 2 x stage2 2
-
-
-def token_grids(config: Config) -> tuple[tuple[int, int], tuple[int, int]]:
-  """(image token grid, BEV token grid): paper ((5, 22), (8, 8))."""
-  px = TRUNK_STRIDE * config.model.patch_size
-  return (config.camera.height // px, config.camera.width // px), (config.lidar.bev_size // px,) * 2
-
-
-def num_tokens(config: Config) -> int:
-  """Tokens of the joint sequence (paper: 5 * 22 + 8 * 8 = 174)."""
-  (ih, iw), (bh, bw) = token_grids(config)
-  return ih * iw + bh * bw
-
 
 def polar_grids(config: Config) -> tuple[polar_ops.PolarGrid, polar_ops.PolarGrid]:
   """The polar grids of the two MBT stages (paper: 25 x 176 over 0-20 m, 13 x 176 over 20-30.4 m)."""
@@ -137,7 +123,7 @@ def reconstruction_targets(inputs: SensorInput, config: Config) -> tuple[jax.Arr
     image patches [B, N_image, (8p)^2 * 3] and LiDAR BEV histogram patches
     [B, N_bev, (8p)^2 * 2] (None for the image-only variant), in token order.
   """
-  px = TRUNK_STRIDE * config.model.patch_size
+  px = config.model.token_px
   image = patchify(inputs.image.astype(jnp.float32), px)
   if config.model.modalities == "camera":
     return image, None
@@ -321,7 +307,7 @@ class MaskFuser(nn.Module):
           encoded, mask
       )  # [B, N, Dd]
       aux["decoder_tokens"] = decoded
-      px = TRUNK_STRIDE * m.patch_size
+      px = m.token_px
       tokens = m.reconstruction_target == "tokens"  # else raw pixels / BEV histogram cells
       reconstruction["reconstruction_image"] = ReconstructionHead(
           m.decoder_dim, m.token_dim if tokens else px * px * 3, dtype=dtype, name="reconstruct_image"

@@ -14,7 +14,7 @@ everything else). At the cpu preset (1 m cells, 0.5 m pooled cells) that is
 2 x 2 samples; at paper (0.5 m cells) one.
 
 Detection: the scene's vehicles (never the ego) as (x, y, length, width,
-yaw) in the LiDAR frame, rendered by `models.detection.draw_centernet_targets`.
+yaw) in the LiDAR frame, rendered by `mfjax.encodings.draw_centernet_targets`.
 """
 
 from __future__ import annotations
@@ -26,8 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from mfjax.configs import LidarConfig
+from mfjax.encodings.centernet import CenterNetTargets, draw_centernet_targets
 from mfjax.geometry.bev import cell_centers, cell_size_m
-from mfjax.models.detection import CenterNetTargets, draw_centernet_targets
 from mfjax.sensors.scene import (BEV_LANE_MARKING, BEV_OTHER, BEV_ROAD, GROUND_MARKING, GROUND_ROAD, MATERIAL_VEHICLE,
                                  GroundMap, Scene, ground_classes)
 

@@ -20,9 +20,9 @@ left. 'token' is MAE's masking of the joint token sequence at test time
 token models (the MaskFuser variants with a ViT or Swin late fusion) have
 joint tokens, so it is refused for TransFuser and the CNN rows.
 
-Patches. A patch is the model's token patch: `patch_px` = 8 * model.patch_size
-pixels (camera) or cells (BEV) per side, on the grid that starts at the top
-left corner. Of the L patches of a damaged input, L - int(L (1 - r)) are
+Patches. A patch is the model's token patch (`mfjax.encodings.tokens`):
+`patch_px` = model.token_px = 8 * model.patch_size pixels (camera) or cells
+(BEV) per side, on the grid that starts at the top left corner. Of the L patches of a damaged input, L - int(L (1 - r)) are
 blanked, the count MAE removes (`layers/masking.py`), chosen uniformly without
 replacement by sorting uniform noise, independently for the camera and the
 BEV; a dropped sensor has all L blanked. Blanking sets the pixels / cells to
@@ -54,6 +54,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+from mfjax.encodings.tokens import token_grids
 from mfjax.geometry.bev import metres_to_cells
 
 DAMAGE_MODES = ("patch", "patch_camera", "patch_lidar", "camera_drop", "lidar_drop", "token")
@@ -152,7 +153,7 @@ def damage_frame(rng: jax.Array, image: jax.Array, lidar_bev: jax.Array, ratio: 
     rng: the key (see the module docstring for the modes).
     image: [H, W, 3]; lidar_bev: [S, S, C]; H, W, S divisible by patch_px.
     ratio: fraction in [0, 1], a float or a traced [] array.
-    patch_px: patch side in px / cells (8 * model.patch_size).
+    patch_px: patch side in px / cells (model.token_px).
     damage: a mode of `DAMAGE_MODES` ('token' leaves the sensors intact).
     mode: 'frame' or 'episode'.
     frame: [] int, the frame index ('frame' mode).
@@ -213,8 +214,6 @@ def token_segments(config) -> tuple[int, ...]:
 
   Raises ValueError for networks without joint tokens (TransFuser, CNN late fusion).
   """
-  from mfjax.models.maskfuser import token_grids
-
   m = config.model
   if m.architecture != "maskfuser" or m.late_fusion == "cnn":
     raise ValueError(f"'token' damage masks the joint tokens of a token model (a MaskFuser variant with a ViT or Swin "

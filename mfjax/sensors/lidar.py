@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mfjax.configs import LidarConfig
-from mfjax.models.lidar_encoder import bev_histogram
+from mfjax.encodings.histogram import bev_histogram
 from mfjax.sensors import noise as noise_lib
 from mfjax.sensors.raycast import Primitives, cast_columns, materialize, resolve_rows
 from mfjax.sensors.scene import GROUND_REFLECTIVITY, MATERIAL_REFLECTIVITY, GroundMap, Scene, ground_classes
@@ -159,7 +159,7 @@ def scan_lidar(scene: Scene, ground: GroundMap, rng: jax.Array, lidar: LidarConf
 
 
 def lidar_bev(scan: LidarScan, lidar: LidarConfig) -> jax.Array:
-  """TransFuser's 2-channel BEV histogram of a scan: [..., S, S, 2] (`models.lidar_encoder.bev_histogram`)."""
+  """TransFuser's 2-channel BEV histogram of a scan: [..., S, S, 2] (`mfjax.encodings.bev_histogram`)."""
   return bev_histogram(scan.points, scan.valid, lidar)
 
 

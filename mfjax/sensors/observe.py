@@ -132,7 +132,7 @@ def make_sensor_fn(sensors: SensorConfig, world_config):
   from mfjax.sim.env import target_point_ego  # the sim's ego-frame target point
 
   config = sensors.config
-  patch_px = 8 * config.model.patch_size
+  patch_px = config.model.token_px
 
   def sensor_fn(world, towns, conditions=None, lidar_rotation=None) -> tuple[dict, dict]:
     scene = scene_from_world(world, towns, world_config, sensors.budget)

@@ -32,12 +32,12 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from mfjax.encodings import num_tokens
 from mfjax.layers.masking import per_sample_noise
 from mfjax.losses import stage_terms
-from mfjax.models import MaskFuser, num_tokens
-from mfjax.models.maskfuser import TRUNK_STRIDE
-from mfjax.sensors.damage import TOKEN_MODES, check_token_ratios, damage_inputs
+from mfjax.models import MaskFuser
 from mfjax.objective import objective
+from mfjax.sensors.damage import TOKEN_MODES, check_token_ratios, damage_inputs
 from mfjax.train.state import TrainState
 from mfjax.types import Labels, SensorInput
 
@@ -104,7 +104,7 @@ def make_update_fn(
   if augment > 0 and damage in TOKEN_MODES:  # masked augmentation of the joint tokens: MAE masking in imitation
     check_token_ratios(model.config, [augment])  # refuses TransFuser / CNN rows, and ratios that hide every token
     mask_ratio, augment = augment, 0.0
-  patch_px = TRUNK_STRIDE * model.config.model.patch_size
+  patch_px = model.config.model.token_px
 
   def update(state: TrainState, inputs: SensorInput, labels: Optional[Labels], sample_ids: jax.Array):
     rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)

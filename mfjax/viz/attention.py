@@ -9,8 +9,8 @@ head-averaged softmax of every block into the 'intermediates' collection
 block's [N, N] map is how query token q spreads its attention over the
 joint sequence: the first ih * iw keys are the image tokens (row-major over
 the 5 x 22 grid at the paper preset), the rest the BEV tokens (8 x 8). Each
-image token covers a patch of 8 * patch_size pixels of the stitched camera,
-each BEV token 8 * patch_size cells of the LiDAR histogram (LiDAR frame,
+image token covers a patch of model.token_px (8 * patch_size) pixels of the
+stitched camera, each BEV token model.token_px cells of the LiDAR histogram (LiDAR frame,
 row 0 farthest, forward up, column 0 leftmost), so a key's weight is
 painted over its patch.
 """
@@ -28,7 +28,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from mfjax.configs import Config  # noqa: E402
-from mfjax.models.maskfuser import TRUNK_STRIDE, token_grids  # noqa: E402
+from mfjax.encodings import token_grids  # noqa: E402
 
 
 def encoder_attention(state: dict, config: Config) -> jax.Array:
@@ -95,7 +95,7 @@ def plot_attention(config: Config, image: np.ndarray, lidar_bev: np.ndarray, att
     image: [H, W, 3] in [0, 1]; lidar_bev: [S, S, 2] histogram; attention: [N, N] one block's map.
     queries: (modality, token row, token col) each; the query's own patch is outlined.
   """
-  px = TRUNK_STRIDE * config.model.patch_size
+  px = config.model.token_px
   attention = np.asarray(attention, np.float64)
   bev_gray = np.clip(np.asarray(lidar_bev).sum(-1), 0, 1)  # [S, S]
   fig, axes = plt.subplots(len(queries), 2, figsize=(13, 3.2 * len(queries)),

@@ -17,9 +17,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from mfjax.configs import Config  # noqa: E402
+from mfjax.encodings import token_grids  # noqa: E402
 from mfjax.geometry import camera as camera_geometry  # noqa: E402
 from mfjax.layers import polar as polar_ops  # noqa: E402
-from mfjax.models.maskfuser import TRUNK_STRIDE, polar_grids, token_grids  # noqa: E402
+from mfjax.models.maskfuser import polar_grids  # noqa: E402
 
 
 def _save(fig, path: str) -> str:
@@ -69,7 +70,7 @@ def plot_masking(config: Config, image: np.ndarray, lidar_bev: np.ndarray, mask:
     mask: [N] token mask (1 = removed), image tokens first.
   """
   (ih, iw), (bh, bw) = token_grids(config)
-  px = TRUNK_STRIDE * config.model.patch_size
+  px = config.model.token_px
   mask = np.asarray(mask)
   image_mask = np.kron(mask[: ih * iw].reshape(ih, iw), np.ones((px, px)))[..., None]
   bev_mask = np.kron(mask[ih * iw :].reshape(bh, bw), np.ones((px, px)))

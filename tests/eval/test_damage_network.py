@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from mfjax.configs import get_config
+from mfjax.encodings import bev_histogram, num_tokens
 from mfjax.eval import ModelAgent
 from mfjax.eval.sensing import route_damage, token_segments
-from mfjax.models import build_model, num_tokens
-from mfjax.models.lidar_encoder import bev_histogram
+from mfjax.models import build_model
 from mfjax.sensors.damage import keep_from_noise
 from mfjax.synthetic import random_batch
 from mfjax.train.state import config_initialiser, example_inputs

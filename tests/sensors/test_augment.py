@@ -11,9 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from mfjax.encodings import bev_histogram, draw_centernet_targets
 from mfjax.geometry.bev import cell_centers, cell_size_m
-from mfjax.models.detection import draw_centernet_targets
-from mfjax.models.lidar_encoder import bev_histogram
 from mfjax.sensors import augment, render_frame
 from mfjax.sensors.conditions import make_conditions
 from mfjax.sensors.scene import BEV_OTHER, BEV_ROAD, GROUND_OTHER, GROUND_ROAD, ego_to_world, make_ground_map, make_scene

@@ -21,7 +21,7 @@ def _blank_patches(x, patch):
 @pytest.mark.parametrize("ratio", [0.25, 0.5, 0.75])
 def test_masks_exactly_the_requested_patch_count(ratio):
   cpu = get_config("cpu")
-  patch = 8 * cpu.model.patch_size
+  patch = cpu.model.token_px
   image = jnp.ones((cpu.camera.height, cpu.camera.width, 3))
   bev = jnp.ones((cpu.lidar.bev_size, cpu.lidar.bev_size, 2))
   fn = jax.jit(lambda k, f: mask_patches(k, image, bev, ratio, patch, "frame", f))

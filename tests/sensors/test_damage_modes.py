@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 
 from mfjax.configs import ConfigError, get_config
+from mfjax.encodings import bev_histogram
 from mfjax.layers.masking import random_masking
-from mfjax.models.lidar_encoder import bev_histogram
 from mfjax.sensors.damage import (DAMAGE_MODES, check_damage, damage_inputs, keep_from_noise, mask_patches,
                                   masked_patch_count, sensor_ratios)
 from mfjax.synthetic import random_batch
 
 CONFIG = get_config("tiny")
-PATCH = 8 * CONFIG.model.patch_size
+PATCH = CONFIG.model.token_px
 RATIO = 0.5
 BATCH = 2
 HISTOGRAM = jax.jit(bev_histogram, static_argnums=2)  # everything jitted: eager ops each compile on their own

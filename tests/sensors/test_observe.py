@@ -90,7 +90,7 @@ def test_env_observation_hook_and_model_batch(tiny):
   assert labels.waypoints.shape == (2, world_config.expert.waypoint_count, 2)
   assert inputs.image.shape == (2, cam.height, cam.width, 3) and inputs.lidar_points.shape == (2, lid.max_points, 4)
   # Damage at 25 %: a quarter of the camera patches are black.
-  patch = 8 * m.patch_size
+  patch = m.token_px
   blocks = np.asarray(inputs.image[0]).reshape(cam.height // patch, patch, cam.width // patch, patch, 3)
   black = np.all(blocks == 0, axis=(1, 3, 4))
   assert black.sum() == black.size - int(black.size * 0.75)

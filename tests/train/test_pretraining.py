@@ -98,8 +98,9 @@ def test_paper_pretraining_update_has_no_waypoint_term(tiny_update_shapes):
 
 
 def test_token_reconstruction_target_shapes_and_stop_gradient():
+  from mfjax.encodings import token_grids
   from mfjax.models import build_model
-  from mfjax.models.maskfuser import token_grids, token_reconstruction_targets
+  from mfjax.models.maskfuser import token_reconstruction_targets
   from mfjax.objective import objective
   from mfjax.synthetic import random_batch
 

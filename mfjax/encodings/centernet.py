@@ -1,5 +1,9 @@
 """CenterNet targets and decoding for the BEV vehicle detection task, in pure JAX.
 
+The sensors draw the targets from the scene's boxes (`mfjax.sensors.bev_labels`),
+the losses read them, and `decode_detections` turns the network's CenterNet
+head outputs back into boxes.
+
 Grid and frames follow `mfjax.geometry.bev`: the label grid has `size` cells
 per side over the LiDAR BEV extent (x in [0, R) ahead of the LiDAR mount,
 y in [-R/2, R/2), R = lidar.range_m, metres, LiDAR frame, x forward, y left);
