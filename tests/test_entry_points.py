@@ -46,7 +46,7 @@ HELP_MODULES = [
     "experiments.results_ci",
     "experiments.bench_gif",
     "experiments.flop_estimate",
-    "mfjax.sim.evaluate",
+    "experiments.evaluate_expert",
     "mfjax.sim.render",
 ]
 

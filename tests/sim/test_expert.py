@@ -5,14 +5,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mfjax.sim import evaluate
+from experiments.evaluate_expert import expert_suite, summarise
+from mfjax.eval import ExpertAgent, evaluate
 from test_infractions import _approach_red_light
 
 
 @pytest.mark.slow
 def test_expert_completes_the_tiny_held_out_routes():
-  results = evaluate.evaluate_expert("tiny", routes=4, chunk=500, verbose=False)
-  summary = evaluate.summarise(results)
+  result = evaluate(ExpertAgent(), expert_suite(routes=4), world="tiny")
+  summary, results = summarise(result), result["routes"]
   assert summary["routes"] == 4 and summary["mean_length_m"] > 300
   assert summary["distance_completion"] >= 95.0, results
   assert summary["collision_free_fraction"] >= 0.75, results
