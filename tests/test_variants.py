@@ -6,6 +6,8 @@ shape and size checks run on `jax.eval_shape`, the layer checks on tiny
 modules against numpy.
 """
 
+import types
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -88,7 +90,8 @@ def test_the_closed_loop_agent_and_export_trace_through_transfuser(tiny_config):
   obs = {"pixels/camera": inputs.image, "lidar/bev": inputs.lidar_bev, "target_point": inputs.target_point,
          "lidar/points": inputs.lidar_points, "lidar/valid": inputs.lidar_valid}
   state = jax.vmap(lambda k: agent.init(k, 0.25))(jax.random.split(jax.random.key(1), 2))
-  _, outputs = jax.eval_shape(agent.decide, params, state, obs)
+  env_state = types.SimpleNamespace(pipeline_state=types.SimpleNamespace(ego=types.SimpleNamespace(speed=jnp.zeros(2))))
+  _, _, outputs = jax.eval_shape(lambda p, s, o: agent.act(p, env_state, o, s, None), params, state, obs)
   assert outputs["waypoints"].shape == (2, config.model.num_waypoints, 2)
 
 

@@ -7,6 +7,7 @@ from mfjax.control.pid import (
     acts_this_frame,
     agent_step,
     aim_angle,
+    decision_step,
     desired_speed,
     init_controller,
     pid_control,
@@ -15,5 +16,5 @@ from mfjax.control.pid import (
 
 __all__ = [
     "ControllerConfig", "ControllerConfigError", "ControllerState", "acts_this_frame", "agent_step", "aim_angle",
-    "desired_speed", "init_controller", "pid_control", "pid_step",
+    "decision_step", "desired_speed", "init_controller", "pid_control", "pid_step",
 ]

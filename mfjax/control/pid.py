@@ -54,7 +54,10 @@ frames; on frames with frame % action_repeat == 0 the controller runs
 (`pid_control`) and stores its action, on the others it returns the stored
 action and leaves PIDs and counters unchanged (TransFuser returns its
 previous `carla.VehicleControl`). `acts_this_frame` tells a scan whether the
-network needs to run at all on a given frame.
+network needs to run at all on a given frame. `decision_step` is one
+network decision of a loop that holds the action itself: `pid_control`,
+with the action stored and `frame` advanced by `action_repeat`, the state
+`agent_step` reaches over those frames.
 
 Everything is jittable, works under `vmap` over a batch of controllers (all
 branches are `jnp.where` selects), and has fixed shapes.
@@ -299,3 +302,26 @@ def agent_step(
   new_state = jax.tree.map(lambda new, old: jnp.where(act, new, old), new_state, state)
   new_state = new_state.replace(frame=state.frame + 1, last_action=action)
   return action[0], action[1], action[2], new_state
+
+
+def decision_step(
+    waypoints: jax.Array,
+    speed: jax.Array,
+    state: ControllerState,
+    config: ControllerConfig,
+    is_stuck: jax.Array | bool | None = None,
+    creep_blocked: jax.Array | bool | None = None,
+) -> tuple[jax.Array, ControllerState]:
+  """One network decision, its action held for `action_repeat` simulator frames by the caller.
+
+  `pid_control` on fresh waypoints; the action is stored in `last_action`
+  and `frame` advances by `action_repeat`: the controls and state of
+  `agent_step` on an acting frame followed by its `action_repeat - 1`
+  repeating frames. Arguments as `pid_control`.
+
+  Returns:
+    (action [3]: steer [-1, 1] (> 0 left), throttle [0, clip_throttle], brake {0, 1}; the new state).
+  """
+  steer, throttle, brake, new_state = pid_control(waypoints, speed, state, config, is_stuck, creep_blocked)
+  action = jnp.stack([steer, throttle, brake])
+  return action, new_state.replace(frame=state.frame + config.action_repeat, last_action=action)

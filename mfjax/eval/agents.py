@@ -1,37 +1,39 @@
-"""Closed-loop agents: pure functions over explicit state pytrees.
+"""Closed-loop agents: `mfjax.agents.core`'s init / act pair over explicit state pytrees.
 
 An agent is a frozen dataclass. Its fields are static: they are hashable and
 form the jit cache key. Its weights are `params`, which is left out of
 equality and hashing and is passed to the compiled loop as an argument. It
-has three methods:
+has two methods:
 
-  init(rng, mask_ratio) -> state                       one route
-  decide(params, state, obs) -> (state, outputs)      batched [B], once per decision
-  control(params, state, env_state) -> (action, state) one route, every sim frame
+  init(rng, mask_ratio) -> state                                  one route
+  act(params, env_state, obs, state, rng) -> (action, state, aux) batched [B], once per decision
 
 The closed loop (`closed_loop.py`) runs one decision every
 `decision_frames` simulator frames: it renders the sensors if
-`uses_sensors`, calls `decide` once on the whole batch, then runs
-`decision_frames` frames of `control` and `env.step`. `action` is [3]:
-steer in [-1, 1] (> 0 left), throttle in [0, 1], brake in [0, 1]. `outputs`
-is a dict of [B, ...] arrays for GIFs; an agent without a network returns {}.
+`uses_sensors` (else `obs` is the env's own observation), calls `act` once
+on the whole batch (rng None: the agents' randomness is in their state) and
+steps every route `decision_frames` frames with the action. `action` is
+[B, 3]: steer in [-1, 1] (> 0 left), throttle in [0, 1], brake in [0, 1].
+`aux` is a dict of [B, ...] arrays for GIFs; an agent without a network
+returns {}.
 
 * `ExpertAgent`: the sim's privileged autopilot, `env_state.info['expert_action']`
   on every frame (20 Hz, no sensors; it needs the env built with
   compute_expert=True, which `uses_expert` asks for).
 * `ModelAgent(config, damage='patch')`: any `mfjax.configs` variant, including the baselines
   `transfuser`, `latent_transfuser` and `image_only`. On each decision (every 2nd frame, TransFuser's
-  action repeat) it applies its damage mode (`mfjax.sensors.damage.DAMAGE_MODES`,
-  static: one per agent, so one per evaluation) in episode mode at the
-  route's mask ratio (`sensing.route_damage`, patch side model.token_px,
-  key from the route's key): blanked camera / BEV patches and the LiDAR
-  points inside them, a dropped sensor, or, for 'token' (token models only),
-  MAE masking of the joint tokens. It then runs
-  `build_model(config).apply(params, SensorInput)` in driving mode and keeps
-  the predicted waypoints [T, 2] (vehicle frame,
-  x forward, y left). On every frame `mfjax.control.agent_step` turns them into
-  controls; the controller itself skips the odd frames (it repeats its stored
-  action). Non-finite predictions (NaN params) give a full brake.
+  action repeat) it turns the observations into the network's inputs
+  (`mfjax.sensors.model_inputs`), applies its damage mode
+  (`mfjax.sensors.damage.DAMAGE_MODES`, static: one per agent, so one per
+  evaluation) in episode mode at the route's mask ratio
+  (`sensing.route_damage`, patch side model.token_px, key from the route's
+  key): blanked camera / BEV patches and the LiDAR points inside them, a
+  dropped sensor, or, for 'token' (token models only), MAE masking of the
+  joint tokens. It then drives with `mfjax.agents.ModelDriver`: the network
+  in driving mode predicts waypoints [T, 2] (vehicle frame, x forward, y
+  left), and `mfjax.control.decision_step` turns them and the route's speed
+  into controls, held for the decision's frames. Non-finite predictions
+  (NaN params) give a full brake.
 * `ScriptedAgent`: open-loop scripted controls for tests and sanity baselines.
   It can take the expert's steering, throttle or brake per channel, or
   constants from its params (`ScriptedPlan`).
@@ -46,14 +48,15 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+from mfjax.agents import ModelDriver
 from mfjax.configs import Config
-from mfjax.control import ControllerConfig, ControllerState, agent_step, init_controller
+from mfjax.control import ControllerConfig, ControllerState, init_controller
 from mfjax.eval.sensing import check_token_ratios, route_damage, token_segments
 from mfjax.sensors.damage import TOKEN_MODES, check_damage
-from mfjax.models import build_model
-from mfjax.types import SensorInput
+from mfjax.sensors.observe import model_inputs
 
-FULL_BRAKE = (0.0, 0.0, 1.0)
+__all__ = ["AGENTS", "ExpertAgent", "ExpertState", "ModelAgent", "ModelAgentState", "ScriptedAgent",
+           "ScriptedPlan", "model_agent"]
 
 
 # ----------------------------------------------------------------------------- expert
@@ -82,13 +85,10 @@ class ExpertAgent:
     del rng, mask_ratio  # the expert is privileged: sensor damage does not reach it
     return ExpertState(frame=jnp.zeros((), jnp.int32))
 
-  def decide(self, params, state: ExpertState, obs: dict) -> tuple[ExpertState, dict]:
-    del params, obs
-    return state, {}
-
-  def control(self, params, state: ExpertState, env_state) -> tuple[jax.Array, ExpertState]:
-    del params
-    return env_state.info["expert_action"], state.replace(frame=state.frame + 1)
+  def act(self, params, env_state, obs, state: ExpertState, rng=None) -> tuple[jax.Array, ExpertState, dict]:
+    """Actions [B, 3] = info['expert_action'] of the batch."""
+    del params, obs, rng
+    return env_state.info["expert_action"], state.replace(frame=state.frame + 1), {}
 
 
 # ----------------------------------------------------------------------------- scripted
@@ -113,14 +113,16 @@ class ScriptedPlan:
 class ScriptedAgent(ExpertAgent):
   """Scripted open-loop controls (params: `ScriptedPlan`); one compile serves every plan.
 
-  Everything but `control` is the expert's: no sensors, no state but the frame count.
+  Everything but `act` is the expert's: no sensors, no state but the frame count.
   """
 
   name: str = "scripted"
 
-  def control(self, params: ScriptedPlan, state: ExpertState, env_state) -> tuple[jax.Array, ExpertState]:
+  def act(self, params: ScriptedPlan, env_state, obs, state: ExpertState, rng=None) -> tuple[jax.Array, ExpertState, dict]:
+    """Actions [B, 3]: the plan's constants, or the expert's value per channel."""
+    del obs, rng
     action = jnp.where(params.use_expert, env_state.info["expert_action"], params.action)
-    return action, state.replace(frame=state.frame + 1)
+    return action, state.replace(frame=state.frame + 1), {}
 
 
 # ----------------------------------------------------------------------------- learned model
@@ -177,19 +179,24 @@ class ModelAgent:
     return ModelAgentState(controller=init_controller(self.controller), waypoints=jnp.zeros((steps, 2), jnp.float32),
                            damage_key=jax.random.fold_in(rng, 0xDA4A6E), mask_ratio=jnp.asarray(mask_ratio, jnp.float32))
 
+  @property
+  def driver(self) -> ModelDriver:
+    return ModelDriver(self.config, self.controller)
+
   def inputs(self, state: ModelAgentState, obs: dict):
     """[B] observations -> (damaged SensorInput, image mask [B, h, w], BEV mask [B, s, s], token_keep [B, N] or None)."""
-    clean = SensorInput(image=obs["pixels/camera"], lidar_bev=obs["lidar/bev"], target_point=obs["target_point"],
-                        lidar_points=obs["lidar/points"], lidar_valid=obs["lidar/valid"])
-    return route_damage(state.damage_key, clean, state.mask_ratio, self.damage, self.config)
+    return route_damage(state.damage_key, model_inputs(obs), state.mask_ratio, self.damage, self.config)
 
-  def decide(self, params, state: ModelAgentState, obs: dict) -> tuple[ModelAgentState, dict]:
-    """One network call on the batch: obs leaves [B, ...] (keys of `sensing.make_route_sensor_fn`)."""
+  def act(self, params, env_state, obs: dict, state: ModelAgentState,
+          rng=None) -> tuple[jax.Array, ModelAgentState, dict]:
+    """One network call on the batch: obs leaves [B, ...] (keys of `sensing.make_route_sensor_fn`) -> actions [B, 3]."""
+    del rng
     inputs, _, _, keep = self.inputs(state, obs)
-    extra = {} if keep is None else {"token_keep": keep}
-    predictions, _ = build_model(self.config).apply(params, inputs, **extra)
+    driver = self.driver
+    predictions = driver.predict(params, inputs, keep)
     waypoints = predictions.waypoints.astype(jnp.float32)  # [B, T, 2]
-    outputs = {
+    action, controller = driver.control(waypoints, env_state.pipeline_state.ego.speed, state.controller)
+    aux = {
         "image": inputs.image,  # [B, H, W, 3], as the network saw it (damaged)
         "lidar_bev": inputs.lidar_bev,  # [B, S, S, 2]
         "waypoints": waypoints,  # [B, T, 2] m, vehicle frame
@@ -197,13 +204,7 @@ class ModelAgent:
         "semantics": jnp.argmax(predictions.semantics, -1).astype(jnp.int8),  # [B, h, w] class
         "depth": predictions.depth,  # [B, h, w] in [0, 1]
     }
-    return state.replace(waypoints=waypoints), outputs
-
-  def control(self, params, state: ModelAgentState, env_state) -> tuple[jax.Array, ModelAgentState]:
-    del params
-    speed = env_state.pipeline_state.ego.speed
-    steer, throttle, brake, controller = agent_step(state.waypoints, speed, state.controller, self.controller)
-    return jnp.stack([steer, throttle, brake]), state.replace(controller=controller)
+    return action, state.replace(controller=controller, waypoints=waypoints), aux
 
 
 def model_agent(config: Config, params: Any, controller: ControllerConfig = ControllerConfig(), name: str = "model",

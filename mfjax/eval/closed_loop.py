@@ -37,9 +37,9 @@ rendered by the loop (`sensing.make_route_sensor_fn`) only on decision
 frames, because the network acts on every 2nd frame (action repeat 2);
 rendering inside env.step would cost twice as much.
 
-One decision = sensors (if the agent uses them), one batched `agent.decide`,
-then `agent.decision_frames` frames of per-route `agent.control` + `env.step`
-(vmapped). The body is a `lax.scan` over `chunk` decisions, jitted once per
+One decision = sensors (if the agent uses them), one batched `agent.act`
+(`mfjax.agents.core`'s interface), then `agent.decision_frames` frames of
+`env.step` (vmapped) with its actions. The body is a `lax.scan` over `chunk` decisions, jitted once per
 (agent, world, chunk, recorded slots) and cached. Every route ends by its
 timeout (0.8 s/m * counted length + 5 s), so the loop terminates.
 
@@ -171,8 +171,8 @@ class Loop:
     self.reset = jax.jit(self._reset)
     self.refill = jax.jit(self._refill, static_argnames="initial_state_fn")
     self.observe = jax.jit(self._observe)
-    self.decide = jax.jit(agent.decide)
     self.act = jax.jit(self._act)
+    self.step = jax.jit(self._step)
     self.run = jax.jit(self._run)
     self._executables: dict = {}
 
@@ -214,26 +214,30 @@ class Loop:
       return carry.env_state.obs
     return jax.vmap(self.sensor_fn, in_axes=(0, None, 0))(carry.env_state.pipeline_state, self.env.towns, carry.conditions)
 
-  def _act(self, params, carry: LoopCarry) -> LoopCarry:
-    """`decision_frames` frames of control + env.step."""
+  def _act(self, params, carry: LoopCarry, obs: dict):
+    """One batched `agent.act`: (actions [B, 3], carry with the new agent state, aux)."""
+    action, agent_state, aux = self.agent.act(params, carry.env_state, obs, carry.agent_state, None)
+    return action, carry.replace(agent_state=agent_state), aux
 
-    def frame(c: LoopCarry, _):
-      action, agent_state = jax.vmap(self.agent.control, in_axes=(None, 0, 0))(params, c.agent_state, c.env_state)
-      return c.replace(env_state=jax.vmap(self.env.step)(c.env_state, action), agent_state=agent_state), None
+  def _step(self, carry: LoopCarry, action: jax.Array) -> LoopCarry:
+    """`decision_frames` frames of env.step with the held actions [B, 3]."""
 
-    return jax.lax.scan(frame, carry, None, length=self.agent.decision_frames)[0]
+    def frame(env_state, _):
+      return jax.vmap(self.env.step)(env_state, action), None
+
+    return carry.replace(env_state=jax.lax.scan(frame, carry.env_state, None, length=self.agent.decision_frames)[0])
 
   def _decision(self, params, carry: LoopCarry):
     obs = self._observe(carry)
-    agent_state, outputs = self.agent.decide(params, carry.agent_state, obs)
     recorded = None
     if self.record:
       idx = jnp.asarray(self.record)
       recorded = {"world": jax.tree.map(lambda x: x[idx], carry.env_state.pipeline_state),
-                  "expert_waypoints": carry.env_state.info["expert_waypoints"][idx],
-                  "outputs": jax.tree.map(lambda x: x[idx], outputs)}
-    carry = self._act(params, carry.replace(agent_state=agent_state))
-    return carry, recorded
+                  "expert_waypoints": carry.env_state.info["expert_waypoints"][idx]}
+    action, carry, aux = self._act(params, carry, obs)
+    if self.record:
+      recorded["outputs"] = jax.tree.map(lambda x: x[idx], aux)
+    return self._step(carry, action), recorded
 
   def _run(self, params, carry: LoopCarry):
     """`chunk` decisions; returns (carry, recordings [chunk / record_every, R, ...] or None)."""
@@ -487,7 +491,7 @@ def agent_description(agent) -> dict:
 def time_split(agent, suite: Suite, mask_ratio: float | Sequence[float] = 0.0, repeats: int = 1,
                world: WorldConfig | str = "cpu", *, params: Any = None, decisions: int = 20, trials: int = 3,
                slots: Optional[int] = None) -> dict:
-  """Where a decision's time goes: sensors, model (damage + network), controller + sim, and the fused loop.
+  """Where a decision's time goes: sensors, model (damage + network + controller), sim, and the fused loop.
 
   Each part is jitted on its own over the full batch and timed over
   `decisions` calls (median of `trials`); the fused loop runs `decisions`
@@ -519,15 +523,17 @@ def time_split(agent, suite: Suite, mask_ratio: float | Sequence[float] = 0.0, r
       out = loop.observe(state["carry"])
     jax.block_until_ready(out)
 
+  action = loop.act(params, carry, obs)[0]
+
   def model():
     for _ in range(decisions):
-      out = loop.decide(params, state["carry"].agent_state, obs)
+      out = loop.act(params, state["carry"], obs)
     jax.block_until_ready(out)
 
   def control_sim():
     c = state["carry"]
     for _ in range(decisions):
-      c = loop.act(params, c)
+      c = loop.step(c, action)
     jax.block_until_ready(c)
 
   def fused():

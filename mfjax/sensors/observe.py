@@ -5,6 +5,7 @@
     env = DrivingEnv("cpu", observation_fn=make_observation_fn(sensors, world_config))
     env = LabelsToInfo(create_env(...))                                 # outermost: labels -> info
     inputs, labels = to_model_batch(state.obs, state.info, config)      # SensorInput, Labels
+    inputs = model_inputs(obs)                                          # SensorInput of observations alone
 
 Observation keys (brax convention, 'pixels/...' for images; one env):
   'pixels/camera' [H, W, 3] float32 in [0, 1], 'lidar/bev' [S, S, 2],
@@ -198,15 +199,20 @@ class LabelsToInfo(Wrapper):
     return self._move(self.env.step(state, action))
 
 
+def model_inputs(obs: dict) -> SensorInput:
+  """Observations (keys in the module docstring, leaves [...] or [B, ...]) -> the network's `SensorInput`."""
+  return SensorInput(image=obs["pixels/camera"], lidar_bev=obs["lidar/bev"], target_point=obs["target_point"],
+                     lidar_points=obs["lidar/points"], lidar_valid=obs["lidar/valid"])
+
+
 def to_model_batch(obs: dict, info: dict, config: Config) -> tuple[SensorInput, Labels]:
   """A batch of observations and infos ([B, ...] leaves) -> the model's `SensorInput` and `Labels`.
 
-  Depth labels are scaled to [0, 1] by loss.depth_max (clipped); waypoints are
-  the expert's (info['expert_waypoints']).
+  The inputs are `model_inputs(obs)`; depth labels are scaled to [0, 1] by
+  loss.depth_max (clipped); waypoints are the expert's (info['expert_waypoints']).
   """
   p = LABEL_PREFIX
-  inputs = SensorInput(image=obs["pixels/camera"], lidar_bev=obs["lidar/bev"], target_point=obs["target_point"],
-                       lidar_points=obs["lidar/points"], lidar_valid=obs["lidar/valid"])
+  inputs = model_inputs(obs)
   depth = jnp.clip(info[p + "depth"] / config.loss.depth_max, 0.0, 1.0)
   labels = Labels(waypoints=info["expert_waypoints"], depth=depth, semantics=info[p + "semantics"],
                   bev=info[p + "bev"], heatmap=info[p + "heatmap"], yaw_class=info[p + "yaw_class"],

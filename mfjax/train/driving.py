@@ -15,11 +15,13 @@
   with the episode's weather and daylight (one of 36, drawn per episode), and
   `to_model_batch` turns them into (SensorInput, Labels); the waypoint labels
   are the expert's for the frame's state.
-* Behaviour: the expert (`info['expert_action']`); with `rollout.dagger_beta`
-  > 0, each episode is driven with that probability by the learner (the
-  current params' waypoints through TransFuser's PID, `mfjax.control`) while
-  the expert still labels every frame (DAgger); `rollout.action_noise` adds
-  Gaussian noise to steer and throttle of whoever drives. With
+* Behaviour (`mfjax.train.behaviour.BehaviourPolicy`): the expert
+  (`info['expert_action']`); with `rollout.dagger_beta` > 0, each episode is
+  driven with that probability by the learner (the current params' waypoints
+  through TransFuser's PID, `mfjax.agents.ModelDriver`, turned back into the
+  vehicle frame where the frame was rotated) while the expert still labels
+  every frame (DAgger); `rollout.action_noise` adds Gaussian noise to steer
+  and throttle of whoever drives. With
   `stage='pretrain'` the (beta, noise) pair comes from
   `rollout.pretrain_behaviour` instead (`RolloutConfig.behaviour`): the
   pretraining frames need not be the expert's.
@@ -43,30 +45,22 @@ import dataclasses
 from collections.abc import Callable
 from typing import Any
 
-import flax.struct
 import jax
 import jax.numpy as jnp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from mfjax.agents import ModelDriver
 from mfjax.configs import Config
-from mfjax.control import ControllerConfig, init_controller, pid_control
-from mfjax.models import build_model
+from mfjax.control import ControllerConfig
 from mfjax.sensors import SensorConfig, augment, to_model_batch
 from mfjax.sensors.observe import LABEL_PREFIX, episode_key, make_sensor_fn
 from mfjax.sim import create_env, get_world_config
+from mfjax.train.behaviour import BehaviourPolicy, BehaviourState
 from mfjax.train.frame_store import compact_frames, expand_frames
 from mfjax.train.parallel import DATA_AXIS
 from mfjax.train.replay import replay_init
 from mfjax.train.rollout import LoopState, make_collect, make_sample
 from mfjax.train.state import TrainState
-
-
-@flax.struct.dataclass
-class BehaviourState:
-  """Per env: who drives the episode, and the learner's PID controller."""
-
-  learner_drives: jax.Array  # [N] bool, drawn per episode with probability rollout.dagger_beta
-  controller: Any  # mfjax.control.ControllerState, leaves [N, ...]
 
 
 def _split_devices(num: int, devices: int, what: str) -> int:
@@ -96,8 +90,10 @@ class DrivingWorld:
     self.env = create_env(self.world_config, batch_size=None, split="train")
     self.towns = self.env.unwrapped.towns
     self.sensor_fn = make_sensor_fn(SensorConfig(config), self.world_config)
-    self.controller_config = controller
-    self.model = build_model(config)
+    # The rollout holds each action for rollout.action_repeat sim frames, so the controller counts those.
+    self.controller_config = dataclasses.replace(controller, action_repeat=config.rollout.action_repeat)
+    self.behaviour = BehaviourPolicy(ModelDriver(config, self.controller_config), self.dagger_beta, self.action_noise,
+                                     to_vehicle=self.unrotate_waypoints if self.rotate_lidar else None)
 
   # -- the pieces of make_train_iteration ------------------------------------
   def lidar_rotation(self, env_state) -> jax.Array:
@@ -127,34 +123,15 @@ class DrivingWorld:
     inputs, labels = to_model_batch(obs, info, self.config)
     return inputs.for_encoder(self.config.lidar.encoder), labels  # raw points only for the pillar encoder
 
+  def unrotate_waypoints(self, env_state, waypoints: jax.Array) -> jax.Array:
+    """Waypoints [N, T, 2] predicted on the (rotated) frames of `env_state` -> the vehicle frame the PID drives in."""
+    centre = self.config.lidar.position[:2]
+    return jax.vmap(lambda w, a: augment.rotate_about(w, -a, centre))(waypoints, self.lidar_rotation(env_state))
+
   def policy_fn(self, params, env_state, frames, state: BehaviourState, rng: jax.Array):
-    """Actions [N, 3] (steer, throttle, brake) of the behaviour policy, and its new state."""
-    num = env_state.done.shape[0]
-    key_beta, key_noise = jax.random.split(rng)
-    # A new episode began where the previous step ended one: redraw the driver, reset its controller.
-    new_episode = env_state.done > 0
-    fresh = jax.vmap(lambda _: init_controller(self.controller_config))(jnp.arange(num))
-    controller = jax.tree.map(lambda f, c: jnp.where(new_episode.reshape((-1,) + (1,) * (c.ndim - 1)), f, c),
-                              fresh, state.controller)
-    learner_drives = jnp.where(new_episode, jax.random.uniform(key_beta, (num,)) < self.dagger_beta,
-                               state.learner_drives)
-    actions = env_state.info["expert_action"]
-    if self.dagger_beta > 0.0:
-      inputs, _ = frames
-      waypoints = self.model.apply(params, inputs)[0].waypoints  # [N, T, 2], in the (rotated) frame's view
-      if self.rotate_lidar:  # back to the vehicle frame the PID drives in
-        centre = self.config.lidar.position[:2]
-        waypoints = jax.vmap(lambda w, a: augment.rotate_about(w, -a, centre))(waypoints, self.lidar_rotation(env_state))
-      speed = env_state.pipeline_state.ego.speed
-      steer, throttle, brake, controller = jax.vmap(
-          lambda w, v, c: pid_control(w, v, c, self.controller_config))(waypoints, speed, controller)
-      learner = jnp.stack([steer, throttle, brake], axis=-1)
-      actions = jnp.where(learner_drives[:, None], learner, actions)
-    if self.action_noise > 0.0:
-      noise = self.action_noise * jax.random.normal(key_noise, (num, 2))
-      actions = jnp.concatenate([jnp.clip(actions[:, :1] + noise[:, :1], -1.0, 1.0),
-                                 jnp.clip(actions[:, 1:2] + noise[:, 1:], 0.0, 1.0), actions[:, 2:]], axis=-1)
-    return actions, BehaviourState(learner_drives=learner_drives, controller=controller)
+    """Actions [N, 3] (steer, throttle, brake) of the behaviour policy (`mfjax.train.behaviour`), and its new state."""
+    actions, state, _ = self.behaviour.act(params, env_state, frames, state, rng)
+    return actions, state
 
   # -- state -----------------------------------------------------------------
   def _init_device(self, rng: jax.Array, devices: int) -> tuple[Any, Any, BehaviourState]:
@@ -167,10 +144,7 @@ class DrivingWorld:
     stored = jax.eval_shape(lambda s: compact_frames(self.frame_fn(s)), env_state)
     example = jax.tree.map(lambda x: jnp.zeros(x.shape[1:], x.dtype), stored)
     buffer = replay_init(example, capacity)
-    controller = jax.vmap(lambda _: init_controller(self.controller_config))(jnp.arange(num))
-    policy = BehaviourState(learner_drives=jax.random.uniform(key_beta, (num,)) < self.dagger_beta,
-                            controller=controller)
-    return env_state, buffer, policy
+    return env_state, buffer, self.behaviour.init(key_beta, num)
 
   def init_loop(self, train_state: TrainState, mesh: Mesh, seed: int) -> LoopState:
     """Fresh envs, buffers and policies on every device of `mesh`, plus the replicated train state."""

@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mfjax.control import ControllerConfig, ControllerConfigError, agent_step, init_controller, pid_control
+from mfjax.control import (ControllerConfig, ControllerConfigError, agent_step, decision_step, init_controller,
+                           pid_control)
 
 CONFIG = ControllerConfig()
 TURN = (1.25, 0.75, 0.3)  # KP, KI, KD
@@ -255,6 +256,21 @@ def test_agent_step_repeats_the_action_on_odd_frames():
   # Frame 2 runs the controller again: the window advances.
   _, _, _, state = step(wp, 4.0, state)
   np.testing.assert_allclose(state.turn_window[-2:], [0.5, 0.5], rtol=1e-6)
+
+
+def test_decision_step_is_agent_step_over_its_repeated_frames():
+  wp = jnp.array([[1.0, 0.5], [3.0, 1.0], [5.0, 1.5], [7.0, 2.0]])
+  decide = jax.jit(lambda w, v, s: decision_step(w, v, s, CONFIG))
+  step = jax.jit(lambda w, v, s: agent_step(w, v, s, CONFIG))
+  state = init_controller(CONFIG)
+  decided = state
+  for speed in (0.0, 2.0, 4.5):
+    action, decided = decide(wp, speed, decided)
+    for _ in range(CONFIG.action_repeat):
+      steer, throttle, brake, state = step(wp, speed, state)
+      np.testing.assert_array_equal(action, [steer, throttle, brake])
+    for a, b in zip(jax.tree.leaves(decided), jax.tree.leaves(state)):
+      np.testing.assert_array_equal(a, b)
 
 
 def test_config_validate():
