@@ -25,13 +25,85 @@ chunks of the fixed batch and gives its wall time as (median chunk) x (its
 chunk count), which is exact from the new run's per-episode end times
 because results do not depend on the slot count. With `--old full` it also
 counts the episodes whose results differ between the two modes.
-`--split` adds `time_split`'s sensors / model / controller+sim split.
+`--split` adds `time_split`'s sensors / model (damage, network, controller) / sim split.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import time
+from collections.abc import Sequence
+from typing import Any, Optional
+
+
+def time_split(agent, suite, mask_ratio: float | Sequence[float] = 0.0, repeats: int = 1,
+               world="cpu", *, params: Any = None, decisions: int = 20, trials: int = 3,
+               slots: Optional[int] = None) -> dict:
+  """Where a decision's time goes: sensors, agent (damage + network + controller), sim, and the fused loop.
+
+  Each part is jitted on its own over the full batch and timed over
+  `decisions` calls (median of `trials`); the fused loop runs `decisions`
+  decisions in one call, on the first `slots` episodes (None: all). Returns
+  ms per decision for the batch and the fused sim-s per wall-s.
+  """
+  import jax
+  import numpy as np
+
+  from mfjax.eval.closed_loop import as_world, episodes, get_loop, initial_carry, resolve_slots
+
+  world = as_world(world)
+  ratios = [float(mask_ratio)] if np.ndim(mask_ratio) == 0 else [float(r) for r in mask_ratio]
+  params = agent.params if params is None else params
+  batch = episodes(suite, world, ratios, repeats)
+  batch = batch[:resolve_slots(slots, len(batch))]
+  loop = get_loop(agent, world, decisions)
+  carry = initial_carry(loop, suite, batch)
+
+  def median_ms(fn) -> float:
+    fn()  # compile / warm
+    times = []
+    for _ in range(trials):
+      start = time.perf_counter()
+      fn()
+      times.append((time.perf_counter() - start) * 1000.0 / decisions)
+    return float(np.median(times))
+
+  obs = loop.observe(carry)
+  state = {"carry": carry}
+
+  def sensors():
+    for _ in range(decisions):
+      out = loop.observe(state["carry"])
+    jax.block_until_ready(out)
+
+  action = loop.act(params, carry, obs)[0]
+
+  def model():
+    for _ in range(decisions):
+      out = loop.act(params, state["carry"], obs)
+    jax.block_until_ready(out)
+
+  def sim():
+    c = state["carry"]
+    for _ in range(decisions):
+      c = loop.step(c, action)
+    jax.block_until_ready(c)
+
+  def fused():
+    jax.block_until_ready(loop.run(params, state["carry"]))
+
+  parts = {"sensors_ms": median_ms(sensors) if agent.uses_sensors else 0.0, "model_ms": median_ms(model),
+           "sim_ms": median_ms(sim), "fused_ms": median_ms(fused)}  # fused: `decisions` per call
+  total = parts["sensors_ms"] + parts["model_ms"] + parts["sim_ms"]
+  decision_s = agent.decision_frames * world.dt
+  return {
+      "batch": len(batch), "decisions": decisions, "trials": trials, "decision_s": decision_s, **parts,
+      "parts_sum_ms": total,
+      "fraction": {k: parts[k] / max(total, 1e-9) for k in ("sensors_ms", "model_ms", "sim_ms")},
+      "env_sim_s_per_wall_s": len(batch) * decision_s / (parts["fused_ms"] / 1000.0),
+      "per_route_ms": parts["fused_ms"] / len(batch),
+  }
 
 
 def main(argv=None) -> dict:
@@ -45,7 +117,7 @@ def main(argv=None) -> dict:
   parser.add_argument("--chunk_s", type=float, default=5.0)
   parser.add_argument("--old", choices=("full", "chunks"), default="full")
   parser.add_argument("--old_chunks", type=int, default=3, help="timed chunks of the fixed batch with --old chunks")
-  parser.add_argument("--split", action="store_true", help="also time sensors / model / controller+sim apart")
+  parser.add_argument("--split", action="store_true", help="also time sensors / model + controller / sim apart")
   parser.add_argument("--decisions", type=int, default=20, help="decisions per timed call of --split")
   parser.add_argument("--trials", type=int, default=3)
   parser.add_argument("--quiet", action="store_true")
@@ -55,7 +127,7 @@ def main(argv=None) -> dict:
   import numpy as np
 
   from mfjax.checkpoints import EMBEDDED_MODEL, load_model
-  from mfjax.eval import evaluate, get_suite, model_agent, time_split
+  from mfjax.eval import evaluate, get_suite, model_agent
   from mfjax.eval.closed_loop import DEFAULT_SLOTS, as_world
 
   suite = get_suite(args.suite)
@@ -110,7 +182,7 @@ def main(argv=None) -> dict:
     split = time_split(agent, suite, ratios, args.repeats, args.world, decisions=args.decisions, trials=args.trials,
                        slots=slots)
     print(f"per decision ({split['decision_s']:.2f} s of sim) for a batch of {split['batch']}, median of {args.trials}:")
-    for key in ("sensors_ms", "model_ms", "control_sim_ms"):
+    for key in ("sensors_ms", "model_ms", "sim_ms"):
       print(f"  {key[:-3]:12s} {split[key]:8.1f} ms  ({100 * split['fraction'][key]:.0f} %)")
     print(f"  fused loop {split['fused_ms']:.1f} ms ({split['per_route_ms']:.1f} ms per slot)")
     out["split"] = split

@@ -26,11 +26,12 @@ import argparse
 
 import jax
 
-from mfjax import benchmarking
 from mfjax.configs import get_config
 from mfjax.models import MaskFuser
 from mfjax.objective import objective
 from mfjax.synthetic import random_batch
+
+from . import benchmarking
 
 
 def bench_preset(name: str, batch: int, repeats: int, peak: float) -> list[dict]:

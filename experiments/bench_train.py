@@ -30,13 +30,14 @@ import json
 import jax
 import jax.numpy as jnp
 
-from mfjax import benchmarking
 from mfjax.configs import get_config
 from mfjax.models import build_model
 from mfjax.synthetic import random_batch
 from mfjax.train import create_train_state, data_mesh, make_optimizer, make_update_fn, parallel_update, replicate
 from mfjax.train.driving import DrivingWorld
 from mfjax.train.rollout import make_rollout
+
+from . import benchmarking
 
 
 def bench_stage(config, stage: str, repeats: int, peak: float, devices=None) -> dict:

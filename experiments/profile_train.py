@@ -30,11 +30,12 @@ import tempfile
 
 import jax
 
-from mfjax import benchmarking
 from mfjax.configs import get_config
 from mfjax.models import build_model
 from mfjax.synthetic import random_batch
 from mfjax.train import create_train_state, data_mesh, make_optimizer, make_update_fn, parallel_update, replicate
+
+from . import benchmarking
 
 # First module below the network in an op_name -> part of the network.
 MODULE_PARTS = {

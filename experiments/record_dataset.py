@@ -69,6 +69,6 @@ def main(argv=None) -> None:
 if __name__ == "__main__":
   import sys
 
-  from mfjax.train.cli import one_line_errors
+  from .training_cli import one_line_errors
 
-  sys.exit(one_line_errors(main, "python -m experiments.record_dataset"))
+  sys.exit(one_line_errors(main, f"python -m {__spec__.name}"))

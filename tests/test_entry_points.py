@@ -34,6 +34,7 @@ HELP_MODULES = [
     "experiments.bench_env",
     "experiments.bench_sensors",
     "experiments.render_sensors",
+    "experiments.render_rollout",
     "experiments.pretrain",
     "experiments.train",
     "experiments.record_dataset",
@@ -47,7 +48,9 @@ HELP_MODULES = [
     "experiments.bench_gif",
     "experiments.flop_estimate",
     "experiments.evaluate_expert",
-    "mfjax.sim.render",
+    "experiments.closed_loop",
+    "experiments.bench_closed_loop",
+    "experiments.variants",
 ]
 
 # `python -m NAME --help` for every NAME in one interpreter: runpy runs each module as __main__.
@@ -65,6 +68,21 @@ for name in sys.argv[1:]:
   out[name] = {"code": code, "stdout": buffer.getvalue()}
 print(json.dumps(out))
 """
+
+
+def test_every_entry_point_is_in_experiments_and_listed():
+  """Every `__main__` lives in experiments/ and is in HELP_MODULES; pyproject.toml lists every package."""
+  import pathlib
+  import tomllib
+
+  root = pathlib.Path(__file__).resolve().parent.parent
+  mains = sorted(f"experiments.{p.stem}" for p in (root / "experiments").glob("*.py")
+                 if 'if __name__ == "__main__":' in p.read_text())
+  assert mains == sorted(HELP_MODULES)
+  assert not [str(p) for p in (root / "mfjax").rglob("*.py") if 'if __name__ == "__main__":' in p.read_text()]
+  packages = sorted(".".join(p.parent.relative_to(root).parts) for p in (root / "mfjax").rglob("__init__.py"))
+  listed = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+  assert sorted(listed) == packages + ["mfjax_experiments"]
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,8 @@ __all__ = ["INFRACTION_NAMES", "LEADERBOARD_PENALTIES", "PENALTIES", "aggregate"
 from mfjax.eval.suites import LONGSET6, LONGSET6_FULL, SMOKE, SUITES, RouteSpec, Suite, SuiteError, get_suite  # noqa: E402
 from mfjax.eval.agents import (  # noqa: E402
     ExpertAgent, ModelAgent, ModelAgentState, ScriptedAgent, ScriptedPlan, model_agent)
-from mfjax.eval.closed_loop import STATUS_NAMES, evaluate, time_split  # noqa: E402
+from mfjax.eval.closed_loop import STATUS_NAMES, evaluate  # noqa: E402
 
 __all__ += ["LONGSET6", "LONGSET6_FULL", "SMOKE", "SUITES", "RouteSpec", "Suite", "SuiteError", "get_suite",
             "ExpertAgent", "ModelAgent", "ModelAgentState", "ScriptedAgent", "ScriptedPlan", "model_agent",
-            "STATUS_NAMES", "evaluate", "time_split"]
+            "STATUS_NAMES", "evaluate"]

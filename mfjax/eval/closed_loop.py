@@ -61,8 +61,9 @@ env_sim_s_per_wall_s = slot_sim_s / wall_s (every slot, live or not, costs
 the same network time); route_sim_s_per_wall_s = sum of episode end times /
 wall_s (useful simulated driving); dead_fraction = 1 - route-s / slot-s, the share of the network's
 work spent on slots whose episode had ended (or that were empty);
-chunk_wall_s, the wall seconds of each chunk. `time_split` times the
-separately jitted parts.
+chunk_wall_s, the wall seconds of each chunk. `Loop.observe`, `.act` and
+`.step` are the parts of a decision jitted on their own
+(`experiments/bench_closed_loop.py --split` times them).
 """
 
 from __future__ import annotations
@@ -486,70 +487,6 @@ def agent_description(agent) -> dict:
     desc["controller"] = dataclasses.asdict(agent.controller)
     desc["damage"] = agent.damage
   return desc
-
-
-def time_split(agent, suite: Suite, mask_ratio: float | Sequence[float] = 0.0, repeats: int = 1,
-               world: WorldConfig | str = "cpu", *, params: Any = None, decisions: int = 20, trials: int = 3,
-               slots: Optional[int] = None) -> dict:
-  """Where a decision's time goes: sensors, model (damage + network + controller), sim, and the fused loop.
-
-  Each part is jitted on its own over the full batch and timed over
-  `decisions` calls (median of `trials`); the fused loop runs `decisions`
-  decisions in one call, on the first `slots` episodes (None: all). Returns
-  ms per decision for the batch and the fused sim-s per wall-s.
-  """
-  world = as_world(world)
-  ratios = [float(mask_ratio)] if np.ndim(mask_ratio) == 0 else [float(r) for r in mask_ratio]
-  params = agent.params if params is None else params
-  batch = episodes(suite, world, ratios, repeats)
-  batch = batch[:resolve_slots(slots, len(batch))]
-  loop = get_loop(agent, world, decisions)
-  carry = initial_carry(loop, suite, batch)
-
-  def median_ms(fn) -> float:
-    fn()  # compile / warm
-    times = []
-    for _ in range(trials):
-      start = time.perf_counter()
-      fn()
-      times.append((time.perf_counter() - start) * 1000.0 / decisions)
-    return float(np.median(times))
-
-  obs = loop.observe(carry)
-  state = {"carry": carry}
-
-  def sensors():
-    for _ in range(decisions):
-      out = loop.observe(state["carry"])
-    jax.block_until_ready(out)
-
-  action = loop.act(params, carry, obs)[0]
-
-  def model():
-    for _ in range(decisions):
-      out = loop.act(params, state["carry"], obs)
-    jax.block_until_ready(out)
-
-  def control_sim():
-    c = state["carry"]
-    for _ in range(decisions):
-      c = loop.step(c, action)
-    jax.block_until_ready(c)
-
-  def fused():
-    jax.block_until_ready(loop.run(params, state["carry"]))
-
-  parts = {"sensors_ms": median_ms(sensors) if agent.uses_sensors else 0.0, "model_ms": median_ms(model),
-           "control_sim_ms": median_ms(control_sim), "fused_ms": median_ms(fused)}  # fused: `decisions` per call
-  total = parts["sensors_ms"] + parts["model_ms"] + parts["control_sim_ms"]
-  decision_s = agent.decision_frames * world.dt
-  return {
-      "batch": len(batch), "decisions": decisions, "trials": trials, "decision_s": decision_s, **parts,
-      "parts_sum_ms": total,
-      "fraction": {k: parts[k] / max(total, 1e-9) for k in ("sensors_ms", "model_ms", "control_sim_ms")},
-      "env_sim_s_per_wall_s": len(batch) * decision_s / (parts["fused_ms"] / 1000.0),
-      "per_route_ms": parts["fused_ms"] / len(batch),
-  }
 
 
 def worst_case_wall_s(suite: Suite, world: WorldConfig | str, num_ratios: int, repeats: int, per_route_decision_ms: float,

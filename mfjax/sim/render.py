@@ -219,15 +219,3 @@ def expert_rollout_gif(path: str, preset: str = "cpu", steps: int = 600, stride:
   """Drives the expert for `steps` steps in one env (`expert_drive`) and writes every `stride`-th frame."""
   env, worlds, waypoints = expert_drive(preset, steps, stride, seed, split)
   save_gif(path, env.towns, worlds, env.config, waypoints=waypoints)
-
-if __name__ == "__main__":
-  import argparse
-
-  parser = argparse.ArgumentParser(description="Writes a GIF of the expert driving one env.")
-  parser.add_argument("--out", default="rollout.gif")
-  parser.add_argument("--preset", default="cpu")
-  parser.add_argument("--steps", type=int, default=600)
-  parser.add_argument("--stride", type=int, default=5)
-  parser.add_argument("--seed", type=int, default=0)
-  args = parser.parse_args()
-  expert_rollout_gif(args.out, args.preset, args.steps, args.stride, args.seed)

@@ -1,4 +1,4 @@
-"""Training: state, the paper's optimizer, the pure data-parallel update, in-loop rollouts on the driving world, checkpoints, the CLI."""
+"""Training: state, the paper's optimizer, the pure data-parallel update, in-loop rollouts on the driving world, checkpoints, runs."""
 
 from mfjax.train.optimizer import decay_step, learning_rate_schedule, make_optimizer, set_decay_step
 from mfjax.train.parallel import DATA_AXIS, data_mesh, maybe_initialize_distributed, parallel_update, replicate, shard_batch
@@ -25,10 +25,11 @@ __all__ = [
 ]
 
 from mfjax.train.checkpoint import Checkpointer, restore_params  # noqa: E402
-from mfjax.train.loop import run_training, synthetic_batch_fn  # noqa: E402
+from mfjax.train.loop import run_training, synthetic_batch_fn, train_stage  # noqa: E402
 from mfjax.train.metrics import MetricsWriter, plot_loss_curves, read_metrics  # noqa: E402
 
-__all__ += ["Checkpointer", "MetricsWriter", "plot_loss_curves", "read_metrics", "restore_params", "run_training", "synthetic_batch_fn"]
+__all__ += ["Checkpointer", "MetricsWriter", "plot_loss_curves", "read_metrics", "restore_params", "run_training", "synthetic_batch_fn",
+            "train_stage"]
 
 from mfjax.checkpoints import CheckpointMismatchError  # noqa: E402
 from mfjax.integrity import IntegrityError  # noqa: E402

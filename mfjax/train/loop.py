@@ -241,6 +241,40 @@ def run_training(
     checkpointer.close()
 
 
+def train_stage(config: Config, stage: Stage, run_dir: str, *, resume: bool = False, init_from: Optional[str] = None,
+                dataset: Optional[str] = None, num_devices: Optional[int] = None,
+                progress: bool = True) -> tuple[TrainState, str]:
+  """One training run as `experiments.pretrain` / `experiments.train` start it; returns (state, loss-curve PNG).
+
+  Refuses, before anything is written or compiled, a `resume` of a missing
+  `run_dir`, an `init_from` without checkpoints/ (or of another network) and
+  an unknown `rollout.world`; trains in the loop, or on the recorded shards
+  in `dataset` (`mfjax.train.dataset.ShardDataset`); then plots
+  RUN/metrics.jsonl to RUN/loss_curves.png.
+  """
+  import os
+
+  from mfjax.train.metrics import plot_loss_curves
+
+  if resume and not os.path.isdir(run_dir):
+    raise FileNotFoundError(f"--resume: {run_dir} does not exist; drop --resume to start a new run there")
+  if dataset is None:
+    check_world(config)
+  if init_from is not None:
+    if not os.path.isdir(os.path.join(init_from, "checkpoints")):
+      raise FileNotFoundError(f"--init_from {init_from}: no checkpoints/ there (expected a training run directory)")
+    check_init_from(init_from, config)
+  batch_fn = None
+  if dataset is not None:
+    from mfjax.train.dataset import ShardDataset
+
+    batch_fn = ShardDataset(dataset, config).batch_fn(config.train.batch_size, config.train.seed)
+  state = run_training(config, stage, run_dir, batch_fn, resume=resume, init_from=init_from, num_devices=num_devices,
+                       progress=progress)
+  picture = plot_loss_curves(os.path.join(run_dir, "metrics.jsonl"), os.path.join(run_dir, "loss_curves.png"))
+  return state, picture
+
+
 def train_loop(source: Any, checkpointer: Checkpointer, writer: MetricsWriter, train: TrainConfig, last: int,
                desc: str = "train", progress: bool = True) -> Any:
   """Advances `source` to step `last`, logging, checking finiteness and saving; returns its final state.

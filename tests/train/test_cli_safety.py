@@ -13,7 +13,7 @@ import pytest
 from mfjax.configs import get_config
 from mfjax.errors import exit_code
 from mfjax.train.checkpoint import Checkpointer
-from mfjax.train.cli import run
+from experiments.training_cli import run
 from mfjax.train.run_lock import LOCK_FILE
 from mfjax.train.stops import NonFiniteError, TrainingInterrupted
 

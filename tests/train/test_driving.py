@@ -17,7 +17,7 @@ from mfjax.checkpoints import load_run
 from mfjax.configs import ConfigError, get_config
 from mfjax.models import MaskFuser
 from mfjax.train import program_config, read_metrics, run_training
-from mfjax.train.cli import main
+from experiments.training_cli import main
 from mfjax.train.driving import DrivingWorld
 from mfjax.train.loop import _programs
 from mfjax.train.parallel import data_mesh

@@ -1,4 +1,4 @@
-"""The command line shared by `experiments.pretrain` and `experiments.train`.
+"""The command line shared by `experiments.pretrain` and `experiments.train` (the run: `mfjax.train.loop.train_stage`).
 
     python -m experiments.pretrain                         # cpu preset, rollouts in the loop
     python -m experiments.pretrain --config tiny --out_dir runs/tiny_pretrain
@@ -63,6 +63,7 @@ def build_parser(stage: Stage, prog: Optional[str] = None) -> argparse.ArgumentP
 
 def main(stage: Stage, argv: Optional[Sequence[str]] = None, prog: Optional[str] = None) -> str:
   """Parses argv, trains, writes the loss curves; returns the run directory."""
+  from mfjax.train.loop import train_stage
   from mfjax.train.parallel import maybe_initialize_distributed
 
   args = build_parser(stage, prog).parse_args(argv)
@@ -70,31 +71,8 @@ def main(stage: Stage, argv: Optional[Sequence[str]] = None, prog: Optional[str]
   overrides = list(args.set) + ([f"train.steps={args.steps}"] if args.steps is not None else [])
   config = get_config(args.config, args.variant, overrides)  # ConfigError names a bad field before anything is written
   out_dir = args.out_dir or os.path.join("runs", f"{args.config}_{args.variant}_{stage}")
-  if args.resume and not os.path.isdir(out_dir):
-    raise FileNotFoundError(f"--resume: {out_dir} does not exist; drop --resume to start a new run there")
-  if args.dataset is None:
-    from mfjax.train.loop import check_world
-
-    check_world(config)
-  init_from = getattr(args, "init_from", None)
-  if init_from is not None:
-    if not os.path.isdir(os.path.join(init_from, "checkpoints")):
-      raise FileNotFoundError(f"--init_from {init_from}: no checkpoints/ there (expected a training run directory)")
-    from mfjax.train.checkpoint import check_init_from
-
-    check_init_from(init_from, config)
-  batch_fn = None
-  if args.dataset is not None:
-    from mfjax.train.dataset import ShardDataset
-
-    batch_fn = ShardDataset(args.dataset, config).batch_fn(config.train.batch_size, config.train.seed)
-
-  from mfjax.train.loop import run_training
-  from mfjax.train.metrics import plot_loss_curves
-
-  state = run_training(config, stage, out_dir, batch_fn, resume=args.resume, init_from=init_from,
-                       num_devices=args.devices, progress=not args.no_progress)
-  picture = plot_loss_curves(os.path.join(out_dir, "metrics.jsonl"), os.path.join(out_dir, "loss_curves.png"))
+  state, picture = train_stage(config, stage, out_dir, resume=args.resume, init_from=getattr(args, "init_from", None),
+                               dataset=args.dataset, num_devices=args.devices, progress=not args.no_progress)
   print(f"{stage}: {int(state.step)} steps in {out_dir}; loss curves in {picture}")
   return out_dir
 
