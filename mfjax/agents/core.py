@@ -18,7 +18,7 @@ throttle in [0, 1], brake in [0, 1]; `aux` a dict of [B, ...] named
 intermediates (what the network saw and predicted, for GIFs), {} for an
 agent without a network. `init`'s arguments are the rollout's episode
 inputs: a route key and mask ratio per episode in evaluation
-(`mfjax.eval.agents`), one key and the batch of envs in training
+(`mfjax.eval.agents`), one key and the number of envs in training
 (`mfjax.train.behaviour`).
 
 The same pair drives in-loop training (`mfjax.train.rollout.make_rollout`
