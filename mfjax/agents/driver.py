@@ -46,7 +46,8 @@ class ModelDriver:
     extra = {} if token_keep is None else {"token_keep": token_keep}
     return build_model(self.config).apply(params, inputs, **extra)[0]
 
-  def control(self, waypoints: jax.Array, speed: jax.Array, controller: ControllerState) -> tuple[jax.Array, ControllerState]:
+  def control(self, waypoints: jax.Array, speed: jax.Array,
+              controller: ControllerState) -> tuple[jax.Array, ControllerState]:
     """Waypoints [B, T, 2] m (vehicle frame) and speeds [B] m/s -> actions [B, 3] and the advanced controllers."""
     return jax.vmap(lambda w, v, c: decision_step(w, v, c, self.controller))(waypoints, speed, controller)
 

@@ -51,8 +51,9 @@ class BehaviourPolicy:
     return BehaviourState(learner_drives=jax.random.uniform(rng, (num,)) < self.dagger_beta,
                           controller=self.driver.init(num))
 
-  def act(self, params, env_state, frames, state: BehaviourState, rng: jax.Array) -> tuple[jax.Array, BehaviourState, dict]:
-    """Actions [N, 3] (steer, throttle, brake) for the frames (SensorInput, Labels) of `env_state`, the new state, {}."""
+  def act(self, params, env_state, frames, state: BehaviourState,
+          rng: jax.Array) -> tuple[jax.Array, BehaviourState, dict]:
+    """Actions [N, 3] (steer, throttle, brake) for the frames (SensorInput, Labels) of `env_state`; new state; {}."""
     num = env_state.done.shape[0]
     key_beta, key_noise = jax.random.split(rng)
     # A new episode began where the previous step ended one: redraw the driver, reset its controller.

@@ -21,6 +21,9 @@ bar showing the loss and samples/s; checkpoints (orbax, async, last k) every
 the latest one (in-loop runs also restore the envs, replay ring and rollout
 rng, so the resumed run ends where an uninterrupted one would);
 `init_from` starts from another run's parameters (pretraining -> imitation).
+`train_stage` is a run as the command line starts it (`experiments.pretrain`
+/ `experiments.train`): argument checks before anything is written, the
+offline shards of `dataset` or the loop, then RUN/loss_curves.png.
 
 In one process, runs of an equal (program config, stage, mesh, mode) share
 their model, optimizer and jitted programs (`_programs`): a resumed or
@@ -38,6 +41,7 @@ and a final checkpoint); see mfjax.train.stops.
 from __future__ import annotations
 
 import functools
+import os
 import signal
 import time
 from collections.abc import Callable
@@ -48,7 +52,7 @@ from tqdm.auto import tqdm
 
 from mfjax.configs import Config, ConfigError, TrainConfig
 from mfjax.train.checkpoint import Checkpointer, check_init_from, restore_params
-from mfjax.train.metrics import MetricsWriter
+from mfjax.train.metrics import MetricsWriter, plot_loss_curves
 from mfjax.train.parallel import check_divisible, data_mesh, parallel_update, replicate, shard_batch
 from mfjax.train.state import TrainState, config_initialiser, example_inputs, program_config
 from mfjax.train.stops import NonFiniteError, StopSignals, TrainingInterrupted, first_non_finite
@@ -252,10 +256,6 @@ def train_stage(config: Config, stage: Stage, run_dir: str, *, resume: bool = Fa
   in `dataset` (`mfjax.train.dataset.ShardDataset`); then plots
   RUN/metrics.jsonl to RUN/loss_curves.png.
   """
-  import os
-
-  from mfjax.train.metrics import plot_loss_curves
-
   if resume and not os.path.isdir(run_dir):
     raise FileNotFoundError(f"--resume: {run_dir} does not exist; drop --resume to start a new run there")
   if dataset is None:

@@ -22,6 +22,9 @@ any brax-style *batched* env (leaves [N, ...]) plugs in:
 
 `frames` is whatever the buffer stores; `replay_sample` must give back the
 (inputs, labels) pair the update takes, so frames are `(SensorInput, Labels)`.
+In-loop training's `policy_fn` is `DrivingWorld.policy_fn`: the `act` of
+`mfjax.train.behaviour.BehaviourPolicy` (`mfjax.agents.core`'s interface)
+without its aux.
 
 Under data parallelism (`axis_name`), every device steps its own N envs,
 keeps its own buffer and policy state and samples its own share of the
