@@ -192,10 +192,9 @@ class ModelAgent:
     """One network call on the batch: obs leaves [B, ...] (keys of `sensing.make_route_sensor_fn`) -> actions [B, 3]."""
     del rng
     inputs, _, _, keep = self.inputs(state, obs)
-    driver = self.driver
-    predictions = driver.predict(params, inputs, keep)
+    action, controller, predictions = self.driver.act(params, inputs, env_state.pipeline_state.ego.speed,
+                                                      state.controller, token_keep=keep)
     waypoints = predictions.waypoints.astype(jnp.float32)  # [B, T, 2]
-    action, controller = driver.control(waypoints, env_state.pipeline_state.ego.speed, state.controller)
     aux = {
         "image": inputs.image,  # [B, H, W, 3], as the network saw it (damaged)
         "lidar_bev": inputs.lidar_bev,  # [B, S, S, 2]
