@@ -4,9 +4,15 @@ For tests, benchmarks and the model demo before the driving world and sensors
 feed real frames. Labels are self-consistent (CenterNet targets are rendered
 from the same random boxes, waypoints run towards the target point), but the
 images are noise: nothing here claims to be a driving scene.
+
+The three generators are jitted (the config and batch size static): one
+compile per (config, batch size) in a process, where eager dispatch would
+compile each of their ~100 ops on its own.
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -25,6 +31,7 @@ def smooth_field(rng: jax.Array, shape: tuple[int, ...], channels: int, cells: i
   return jax.image.resize(coarse, (*lead, h, w, channels), method="bilinear")
 
 
+@functools.partial(jax.jit, static_argnums=(1, 2))
 def random_sensor_input(rng: jax.Array, config: Config, batch_size: int) -> SensorInput:
   """A [batch_size] SensorInput: uniform image, sparse BEV histogram, points, target point."""
   k_image, k_bev, k_points, k_target = jax.random.split(rng, 4)
@@ -46,6 +53,7 @@ def random_sensor_input(rng: jax.Array, config: Config, batch_size: int) -> Sens
   )
 
 
+@functools.partial(jax.jit, static_argnums=1)
 def random_labels(rng: jax.Array, config: Config, inputs: SensorInput) -> Labels:
   """Labels for `inputs`: waypoints towards the target point, smooth random maps, CenterNet targets of random boxes."""
   b = inputs.batch_size
@@ -77,6 +85,7 @@ def random_labels(rng: jax.Array, config: Config, inputs: SensorInput) -> Labels
   )
 
 
+@functools.partial(jax.jit, static_argnums=(1, 2))
 def random_batch(rng: jax.Array, config: Config, batch_size: int) -> tuple[SensorInput, Labels]:
   """(inputs, labels) for `batch_size` synthetic frames."""
   k_inputs, k_labels = jax.random.split(rng)

@@ -74,7 +74,7 @@ def test_tiny_forward_is_finite_and_differentiable():
   model = config.model
   image = jax.random.uniform(jax.random.key(1), (2, config.camera.height, config.camera.width, 3))  # [B, H, W, 3]
   trunk = RegNetTrunk(model)
-  params = trunk.init(jax.random.key(0), image)["params"]
+  params = jax.jit(trunk.init)(jax.random.key(0), image)["params"]
   stem, stage1 = Stem(model.stem_width, model.norm_groups), RegNetStage(**stage_kwargs(model, 0))
   weights = jax.random.normal(jax.random.key(2), (2, 4, 16, model.stage_widths[1]))  # [B, H/8, W/8, w2]
 

@@ -13,7 +13,6 @@ from mfjax.layers import MaskedViT, MBTAttention, PositionSegmentEmbedding, stag
 from mfjax.models import MaskFuser
 from mfjax.objective import objective
 from mfjax.synthetic import random_batch, random_sensor_input
-from mfjax.train.state import config_initialiser, example_inputs
 from mfjax.types import SensorInput
 
 
@@ -65,12 +64,12 @@ def test_driving_mode_is_deterministic_and_needs_no_rng(tiny_config, tiny_batch,
   assert a.reconstruction_image is None
 
 
-def test_pillar_encoder_variant(tiny_config):
+def test_pillar_encoder_variant(tiny_config, host_params):
+  """The pillar branch runs (its training initialiser is compiled by tests/eval/test_damage_network.py)."""
   config = get_config("tiny", overrides=["lidar.encoder=pillars"])
   inputs = random_sensor_input(jax.random.key(0), config, 2)
   model = MaskFuser(config)
-  _, _, init, _ = config_initialiser(config)  # the initialiser training runs (shared through the compile cache)
-  params = init(example_inputs(config), jax.random.key(1)).params
+  params = host_params(jax.eval_shape(lambda x: model.init(jax.random.key(1), x), inputs))
   pred, _ = jax.jit(model.apply)(params, inputs)
   assert np.all(np.isfinite(pred.waypoints))
   assert "pillars" in params["params"]["lidar_encoder"]
@@ -162,12 +161,16 @@ def test_every_loss_term_falls_when_overfitting_one_batch(tiny_config, tiny_batc
     assert last < 0.7 * first, f"{name} did not fall: {first:.4f} -> {last:.4f}"
 
 
-def test_bfloat16_compute_keeps_float32_params(tiny_batch):
+def test_bfloat16_compute_keeps_float32_params(tiny_batch, tiny_state):
   config = get_config("tiny", overrides=["model.dtype=bfloat16"])
   model = MaskFuser(config)
   inputs, _ = tiny_batch
-  params = jax.jit(model.init)(jax.random.key(0), inputs)
-  assert {leaf.dtype for leaf in jax.tree.leaves(params)} == {jnp.dtype(jnp.float32)}
+  # What `init` makes, traced, not compiled: the compute dtype leaves every parameter float32.
+  shapes = jax.eval_shape(model.init, jax.random.key(0), inputs)
+  assert {leaf.dtype for leaf in jax.tree.leaves(shapes)} == {jnp.dtype(jnp.float32)}
+  # The float32 preset's parameters are the same tree (the preset's also hold the MAE decoder's).
+  params = {"params": {k: tiny_state.params["params"][k] for k in shapes["params"]}}
+  assert jax.tree.map(lambda a: (a.shape, a.dtype), params) == jax.tree.map(lambda a: (a.shape, a.dtype), shapes)
   pred, aux = jax.jit(model.apply)(params, inputs)
   assert aux["encoded"].dtype == jnp.bfloat16
   assert pred.waypoints.dtype == jnp.float32 and np.all(np.isfinite(pred.waypoints))

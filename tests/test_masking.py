@@ -55,14 +55,14 @@ def test_nothing_leaks_from_masked_tokens():
   """d(encoder output) / d(masked token) is exactly zero; visible tokens do get gradient."""
   vit = MaskedViT(num_layers=2, num_heads=2)
   tokens = jax.random.normal(jax.random.key(0), (2, 12, 8))
-  params = vit.init({"params": jax.random.key(1), "masking": jax.random.key(2)}, tokens, 0.5)
+  params = jax.jit(vit.init, static_argnums=2)({"params": jax.random.key(1), "masking": jax.random.key(2)}, tokens, 0.5)
   weights = jax.random.normal(jax.random.key(3), (2, 12, 8))
 
   def encoder_output(t):
     restored, aux = vit.apply(params, t, 0.5, rngs={"masking": jax.random.key(4)})
     return (restored * weights).sum(), aux["mask"]
 
-  grad, mask = jax.grad(encoder_output, has_aux=True)(tokens)
+  grad, mask = jax.jit(jax.grad(encoder_output, has_aux=True))(tokens)  # one compile, not one per op
   grad, mask = np.asarray(grad), np.asarray(mask)
   assert mask.sum() == 2 * (12 - 6)
   np.testing.assert_array_equal(grad[mask == 1], 0.0)
@@ -72,10 +72,10 @@ def test_nothing_leaks_from_masked_tokens():
 def test_masked_vit_params_do_not_depend_on_the_ratio():
   vit = MaskedViT(num_layers=1, num_heads=2)
   tokens = jnp.ones((1, 8, 8))
-  a = vit.init({"params": jax.random.key(0), "masking": jax.random.key(0)}, tokens, 0.75)
-  b = vit.init({"params": jax.random.key(0)}, tokens, 0.0)
-  assert jax.tree.structure(a) == jax.tree.structure(b)
-  out, aux = vit.apply(b, tokens, 0.0)
+  a = jax.eval_shape(lambda t: vit.init({"params": jax.random.key(0), "masking": jax.random.key(0)}, t, 0.75), tokens)
+  b = jax.jit(vit.init, static_argnums=2)({"params": jax.random.key(0)}, tokens, 0.0)
+  assert jax.tree.map(lambda x: (x.shape, x.dtype), a) == jax.tree.map(lambda x: (x.shape, x.dtype), b)
+  out, aux = jax.jit(vit.apply, static_argnums=2)(b, tokens, 0.0)
   assert np.asarray(aux["mask"]).sum() == 0 and out.shape == tokens.shape
 
 

@@ -133,6 +133,12 @@ def _agent_keys(keys: jax.Array) -> jax.Array:
   return jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
 
 
+@jax.jit
+def _take_slots(carry, keep: jax.Array):
+  """The carry's slots `keep` ([B'] int) in that order: one compiled gather (indexing eagerly compiles one per leaf)."""
+  return jax.tree.map(lambda x: x[keep], carry)
+
+
 def inputs(suite: Suite, batch: Sequence[Episode]) -> EpisodeInputs:
   """The `EpisodeInputs` of `batch` (numpy leaves)."""
   keys = np.stack([np.asarray(suite.scenario_key(ep.spec.index, ep.repeat)) for ep in batch])
@@ -450,7 +456,7 @@ def evaluate(agent, suite: Suite, mask_ratio: float | Sequence[float] = 0.0, rep
         and half >= len(record_slots):
       # Live slots in ascending order: a recorded episode (slots 0..R-1) moves to a lower slot, still < R.
       keep = np.concatenate([np.flatnonzero(live), np.flatnonzero(~live)])[:half]
-      carry = jax.tree.map(lambda x: x[keep], carry)
+      carry = _take_slots(carry, keep)
       occupant, elapsed = occupant[keep], elapsed[keep]
       compiled, seconds = loop.compiled(params, carry)
       compile_s += seconds

@@ -18,7 +18,6 @@ from mfjax.synthetic import random_batch
 from mfjax.train.state import config_initialiser, example_inputs
 
 RATIO = 0.5
-BATCH_FN = jax.jit(random_batch, static_argnums=(1, 2))  # eager ops would each compile on their own
 
 
 def _init(config):
@@ -30,7 +29,7 @@ def _init(config):
 @pytest.fixture(scope="module")
 def token_model(tiny_state):
   config = get_config("tiny")
-  inputs, _ = BATCH_FN(jax.random.key(0), config, 2)
+  inputs, _ = random_batch(jax.random.key(0), config, 2)
   return config, inputs, tiny_state.params
 
 
@@ -81,7 +80,7 @@ def test_token_damage_is_refused_for_networks_without_tokens():
 def test_pillar_encoder_sees_lidar_damage():
   """With lidar.encoder=pillars, blanked patches lose their points, and the waypoints change."""
   config = get_config("tiny", overrides=["lidar.encoder=pillars"])
-  inputs, _ = BATCH_FN(jax.random.key(0), config, 1)
+  inputs, _ = random_batch(jax.random.key(0), config, 1)
   points = np.asarray(inputs.lidar_points).copy()
   points[..., 0] = np.abs(points[..., 0]) % 32.0  # in the grid's 0-32 m
   points[..., 1] = np.clip(points[..., 1], -15.9, 15.9)

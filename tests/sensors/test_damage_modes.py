@@ -27,7 +27,7 @@ HISTOGRAM = jax.jit(bev_histogram, static_argnums=2)  # everything jitted: eager
 
 @pytest.fixture(scope="module")
 def clean():
-  inputs, labels = jax.jit(random_batch, static_argnums=(1, 2))(jax.random.key(0), CONFIG, BATCH)
+  inputs, labels = random_batch(jax.random.key(0), CONFIG, BATCH)
   points = np.asarray(inputs.lidar_points).copy()
   points[:, :, 0] = np.abs(points[:, :, 0]) % 40.0  # some points beyond the 32 m grid, most inside
   points = jnp.asarray(points)

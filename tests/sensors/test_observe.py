@@ -29,7 +29,7 @@ def test_scene_from_world_matches_the_sim(env, world, tiny):
   veh = jax.tree.map(np.asarray, world.vehicles)
   n_valid = min(int(veh.valid.sum()), scene.vehicles.valid.shape[0])
   assert scene.vehicles.valid.sum() == n_valid > 0
-  back = np.asarray(ego_to_world(scene, jnp.asarray(scene.vehicles.center)))[scene.vehicles.valid]  # [n, 2] world
+  back = np.asarray(jax.jit(ego_to_world)(scene, scene.vehicles.center))[scene.vehicles.valid]  # [n, 2] world
   match = np.linalg.norm(back[:, None] - veh.position[None], axis=-1).argmin(axis=1)
   np.testing.assert_allclose(back, veh.position[match], atol=1e-3)
   yaw = scene.vehicles.yaw[scene.vehicles.valid] + float(world.ego.yaw)
@@ -41,11 +41,11 @@ def test_scene_from_world_matches_the_sim(env, world, tiny):
   if (~kept & veh.valid).any():
     assert dist[~kept & veh.valid].min() >= dist[kept].max() - 3.0  # footprint vs centre distance
   # Light heads carry the sim's light states.
-  states = np.asarray(lights_lib.light_state(env.towns, world.town, world.clock, env.config))
+  states = np.asarray(jax.jit(lambda k, t: lights_lib.light_state(env.towns, k, t, env.config))(world.town, world.clock))
   assert set(scene.lights.state[scene.lights.valid]) <= set(states[np.asarray(env.towns.lights.valid[world.town])])
   # The ego starts on its route's lane: the BEV cells just ahead of the LiDAR on the centre line are not 'other'.
   size = tiny.model.bev_label_size
-  bev = np.asarray(bev_semantic_map(jax.tree.map(jnp.asarray, scene), ground_map(env.towns, env.config), tiny.lidar, size))
+  bev = np.asarray(jax.jit(lambda s: bev_semantic_map(s, ground_map(env.towns, env.config), tiny.lidar, size))(scene))
   assert np.all(bev[-2:, size // 2 - 1: size // 2 + 1] != BEV_OTHER)
 
 

@@ -15,7 +15,7 @@ def _nbytes(tree):
 
 @pytest.fixture(scope="module")
 def frames():
-  return jax.jit(random_batch, static_argnums=(1, 2))(jax.random.key(0), get_config("tiny"), 3)
+  return random_batch(jax.random.key(0), get_config("tiny"), 3)
 
 
 def test_compact_frames_round_trip(frames):
