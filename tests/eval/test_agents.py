@@ -56,7 +56,7 @@ def test_model_agent_finite_controls_and_full_brake_on_nan_params(tiny_model):
   assert not np.array_equal(np.asarray(out.agent_state.waypoints[0]), np.zeros((4, 2)))  # the network ran
   np.testing.assert_array_equal(np.asarray(out.agent_state.mask_ratio), [0.0, 0.0, 0.5, 0.5])
 
-  nan_params = jax.tree.map(lambda x: x * jnp.nan, params)
+  nan_params = jax.jit(lambda p: jax.tree.map(lambda x: x * jnp.nan, p))(params)
   braked, _ = loop.run(nan_params, carry)  # same shapes: no recompilation
   np.testing.assert_array_equal(np.asarray(braked.agent_state.controller.last_action), np.tile([0.0, 0.0, 1.0], (4, 1)))
   assert np.all(np.asarray(braked.env_state.pipeline_state.ego.speed) == 0.0)

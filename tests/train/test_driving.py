@@ -24,6 +24,10 @@ from mfjax.train.parallel import data_mesh
 from mfjax.train.rollout import make_rollout
 
 
+# Device 0's slice of a sharded loop state: one compiled program (indexing eagerly compiles one per leaf).
+_device0 = jax.jit(lambda tree: jax.tree.map(lambda x: x[0], tree))
+
+
 def _max_diff(a, b):
   return max(float(np.max(np.abs(np.asarray(x) - np.asarray(y)))) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
 
@@ -98,8 +102,7 @@ def test_behaviour_policy_expert_dagger_and_noise(tiny_state):
   model, state = MaskFuser(config), tiny_state  # the tiny network (dagger_beta is not a network field)
   world = DrivingWorld(config)
   loop = world.init_loop(state, data_mesh(1), seed=0)
-  env_state = jax.tree.map(lambda x: x[0], loop.env_state)
-  policy_state = jax.tree.map(lambda x: x[0], loop.policy_state)
+  env_state, policy_state = _device0((loop.env_state, loop.policy_state))
   assert bool(np.all(policy_state.learner_drives))
   frames = jax.jit(world.frame_fn)(env_state)
   inputs, labels = frames
@@ -155,11 +158,11 @@ def _held_out_frames(config, seed=123):
   """64 expert frames of 4 other envs, every 9th of their first 136 (the span 16 + 120 training frames cover)."""
   world = DrivingWorld(config)
   loop = world.init_loop(None, data_mesh(1), seed)
-  env_state, policy = jax.tree.map(lambda x: x[0], (loop.env_state, loop.policy_state))
+  env_state, policy = _device0((loop.env_state, loop.policy_state))
   rollout = jax.jit(make_rollout(world.env, world.frame_fn, world.policy_fn, 136, config.rollout.action_repeat))
   _, _, frames, _ = rollout(None, env_state, policy, jax.random.key(seed))
   rows = (jnp.arange(0, 136, 9)[:, None] * 4 + jnp.arange(4)[None, :]).reshape(-1)  # time-major rows
-  return jax.tree.map(lambda x: x[rows], frames)
+  return jax.jit(lambda tree: jax.tree.map(lambda x: x[rows], tree))(frames)
 
 
 @pytest.mark.slow(seconds=200)

@@ -46,7 +46,8 @@ def test_rollouts_fill_the_buffer_compile_once_and_the_waypoint_loss_falls(tiny_
   model, optimizer, _, _ = config_initialiser(config)  # tiny_state's network and optimizer
   env = VmapWrapper(PointEnv())  # batched: reset takes keys [N, 2]
   template_inputs, template_labels = random_batch(jax.random.key(0), config, 1)
-  template = jax.tree.map(lambda x: x[0], (template_inputs.for_encoder(config.lidar.encoder), template_labels))
+  template = jax.jit(lambda t: jax.tree.map(lambda x: x[0], t))((template_inputs.for_encoder(config.lidar.encoder),
+                                                                 template_labels))
 
   def frame_one(obs):
     inputs, labels = template
