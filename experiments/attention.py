@@ -39,7 +39,7 @@ def main(argv=None) -> str:
   from mfjax.checkpoints import EMBEDDED_MODEL, load_model
   from mfjax.eval import get_suite, model_agent
   from mfjax.eval.closed_loop import as_world, episodes, get_loop, initial_carry
-  from mfjax.eval.sensing import check_token_ratios
+  from mfjax.sensors.damage import check_token_ratios
   from mfjax.viz.attention import default_queries, joint_attention, parse_query, plot_attention
 
   config, params, label = load_model(args.checkpoint or EMBEDDED_MODEL, args.step)

@@ -84,34 +84,6 @@ def tiny_state(tiny_config):
 
 
 @pytest.fixture(scope="session")
-def host_params():
-  """host_params(abstract) -> parameters for an abstract param tree, drawn with numpy (see `_host_params`)."""
-  return _host_params
-
-
-def _host_params(abstract):
-  """Parameters for an abstract param tree, drawn with numpy: LeCun-normal kernels, unit scales, zero biases.
-
-  Flax's own initialisers are traced (`jax.eval_shape` of `init`) but not
-  compiled: compiling them costs as much as the forward and backward pass.
-  """
-  import numpy as np
-
-  rng = np.random.default_rng(0)
-
-  def draw(path, leaf):
-    name = jax.tree_util.keystr(path[-1:])
-    if "scale" in name:
-      return np.ones(leaf.shape, leaf.dtype)
-    if "bias" in name or leaf.ndim < 2:
-      return np.zeros(leaf.shape, leaf.dtype)
-    fan_in = int(np.prod(leaf.shape[:-1]))
-    return (rng.standard_normal(leaf.shape) / np.sqrt(fan_in)).astype(leaf.dtype)
-
-  return jax.tree_util.tree_map_with_path(draw, abstract)
-
-
-@pytest.fixture(scope="session")
 def paper_config():
   from mfjax.configs import get_config
 

@@ -51,8 +51,8 @@ import jax.numpy as jnp
 from mfjax.agents import ModelDriver
 from mfjax.configs import Config
 from mfjax.control import ControllerConfig, ControllerState, init_controller
-from mfjax.eval.sensing import check_token_ratios, route_damage, token_segments
-from mfjax.sensors.damage import TOKEN_MODES, check_damage
+from mfjax.eval.sensing import route_damage, token_segments
+from mfjax.sensors.damage import TOKEN_MODES, check_damage, check_token_ratios
 from mfjax.sensors.observe import model_inputs
 
 __all__ = ["AGENTS", "ExpertAgent", "ExpertState", "ModelAgent", "ModelAgentState", "ScriptedAgent",

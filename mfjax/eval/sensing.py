@@ -23,8 +23,8 @@ from __future__ import annotations
 import jax
 
 from mfjax.configs import Config
-from mfjax.sensors.damage import (TOKEN_MODES, TOKEN_SALT, check_damage, check_token_ratios, damage_inputs, mask_patches,
-                                  token_keep, token_segments)
+from mfjax.sensors.damage import (TOKEN_MODES, TOKEN_SALT, check_damage, damage_inputs, mask_patches, token_keep,
+                                  token_segments)
 from mfjax.sensors.observe import SensorConfig, make_sensor_fn
 
 
