@@ -109,7 +109,10 @@ class ExpertConfig:
 
 @dataclasses.dataclass(frozen=True)
 class InfractionConfig:
-  """CARLA leaderboard 1.0 thresholds (REFERENCE.md); the collision repeat rule's constants are in `collisions.py`."""
+  """CARLA leaderboard 1.0 thresholds (scenario_runner, branch leaderboard-1.0, `atomic_criteria.py`).
+
+  The collision repeat rule's constants are in `collisions.py`.
+  """
 
   deviation_m: float = 30.0  # InRouteTest offroad_max: this far (>=) from the route ends it; half of it is "unsafe"
   blocked_speed: float = 0.1  # m/s

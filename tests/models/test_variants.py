@@ -74,7 +74,7 @@ def test_transfuser_at_paper_scale_has_the_reference_stages_fusion_and_size():
   total = count(params)
   gpts = sum(count(params["params"][f"transformer{i + 1}"]) for i in range(4))
   print(f"paper TransFuser: {total / 1e6:.2f} M parameters, of which the four GPTs {gpts / 1e6:.2f} M")
-  assert 165e6 <= total <= 170e6  # the released model, by REFERENCE.md's arithmetic
+  assert 165e6 <= total <= 170e6  # the released model: 4-layer GPTs ~128 M + two RegNetY-3.2GF ~36 M
   assert parameter_count(get_config("paper")) < total  # the paper's claim: MaskFuser is smaller
 
 

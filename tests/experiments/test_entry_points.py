@@ -75,7 +75,7 @@ def test_every_entry_point_is_in_experiments_and_listed():
   import pathlib
   import tomllib
 
-  root = pathlib.Path(__file__).resolve().parent.parent
+  root = pathlib.Path(__file__).resolve().parents[2]
   mains = sorted(f"experiments.{p.stem}" for p in (root / "experiments").glob("*.py")
                  if 'if __name__ == "__main__":' in p.read_text())
   assert mains == sorted(HELP_MODULES)

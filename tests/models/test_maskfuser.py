@@ -1,4 +1,4 @@
-"""The whole network: paper shapes, input errors, learning on one batch (every variant: tests/test_variants.py)."""
+"""The whole network: paper shapes, input errors, learning on one batch (every variant: tests/models/test_variants.py)."""
 
 import flax.linen as nn
 import jax
