@@ -25,6 +25,14 @@ chunks of the fixed batch and gives its wall time as (median chunk) x (its
 chunk count), which is exact from the new run's per-episode end times
 because results do not depend on the slot count. With `--old full` it also
 counts the episodes whose results differ between the two modes.
+
+`--old_checkpoint` drives the old mode with another model (the earlier
+shipped one, `mfjax/assets/cpu_2026a_imitation`): the fixed batch of that
+model against the pool of this one, both timed in this process, the
+cheaper network and the pool together. Its episodes end at other times, so
+`--old chunks` then needs `--old_results FILE:AGENT`, a results.json of
+that model on the same suite, world, ratios and repeats (`experiments.closed_loop`
+writes one), for its chunk count and its own route-seconds.
 `--split` adds `time_split`'s sensors / model (damage, network, controller) / sim split.
 """
 
@@ -117,6 +125,9 @@ def main(argv=None) -> dict:
   parser.add_argument("--chunk_s", type=float, default=5.0)
   parser.add_argument("--old", choices=("full", "chunks"), default="full")
   parser.add_argument("--old_chunks", type=int, default=3, help="timed chunks of the fixed batch with --old chunks")
+  parser.add_argument("--old_checkpoint", default=None, help="another model for the old mode (default: the same one)")
+  parser.add_argument("--old_results", default=None,
+                      help="FILE:AGENT, that model's results.json entry on these episodes (with --old_checkpoint, chunks)")
   parser.add_argument("--split", action="store_true", help="also time sensors / model + controller / sim apart")
   parser.add_argument("--decisions", type=int, default=20, help="decisions per timed call of --split")
   parser.add_argument("--trials", type=int, default=3)
@@ -138,29 +149,40 @@ def main(argv=None) -> dict:
     raise SystemExit(f"--slots {slots} >= the {episodes} episodes ({args.suite} routes x {len(ratios)} ratios x "
                      f"{args.repeats} repeats): the pool would refill nothing and both modes would run the same "
                      "batch; pass --slots below the episode count or more --repeats")
+  old_end_times = None
+  if args.old_checkpoint and args.old == "chunks":
+    if not args.old_results:
+      raise SystemExit("--old_checkpoint with --old chunks needs --old_results FILE:AGENT (the old model's end times)")
+    old_end_times = _recorded_end_times(args.old_results, suite, ratios, args.repeats, as_world(args.world).name)
   config, params, label = load_model(args.checkpoint or EMBEDDED_MODEL)
   agent = model_agent(config, params, name=label)
+  old_agent, old_label = agent, label
+  if args.old_checkpoint:
+    old_config, old_params, old_label = load_model(args.old_checkpoint)
+    old_agent = model_agent(old_config, old_params, name=old_label)
   common = dict(chunk_s=args.chunk_s, verbose=not args.quiet)
   print(f"devices {jax.devices()}  suite {suite.tag}  world {args.world}  model {label} ({config.name})  "
-        f"ratios {ratios} x repeats {args.repeats}", flush=True)
+        f"old mode: {old_label}  ratios {ratios} x repeats {args.repeats}", flush=True)
 
   new = evaluate(agent, suite, ratios, args.repeats, args.world, slots=slots, **common)
   t = new["timing"]
   end_times = np.array([r["end_time_s"] for r in new["routes"]])
   route_s = float(end_times.sum())
-  old_chunks = math.ceil(float(end_times.max()) / t["chunk_s"] - 1e-6)
+  old_ends = end_times if old_end_times is None else old_end_times
+  old_route_s = float(old_ends.sum())
+  old_chunks = math.ceil(float(old_ends.max()) / t["chunk_s"] - 1e-6)
   if args.old == "full":
-    old = evaluate(agent, suite, ratios, args.repeats, args.world, slots=None, **common)
+    old = evaluate(old_agent, suite, ratios, args.repeats, args.world, slots=None, **common)
     o = old["timing"]
-    differ = sum(a != b for a, b in zip(old["routes"], new["routes"]))
+    differ = None if args.old_checkpoint else sum(a != b for a, b in zip(old["routes"], new["routes"]))
   else:
-    old = evaluate(agent, suite, ratios, args.repeats, args.world, slots=None, max_time_s=args.old_chunks * t["chunk_s"],
-                   chunk_s=args.chunk_s, verbose=False)
+    old = evaluate(old_agent, suite, ratios, args.repeats, args.world, slots=None,
+                   max_time_s=args.old_chunks * t["chunk_s"], chunk_s=args.chunk_s, verbose=False)
     o = dict(old["timing"])
     o["wall_s"] = old_chunks * float(np.median(o["chunk_wall_s"]))
     o["chunks"], o["sim_s"] = old_chunks, old_chunks * t["chunk_s"]
-    o["route_sim_s_per_wall_s"] = route_s / o["wall_s"]
-    o["dead_fraction"] = 1.0 - route_s / (o["slots"] * o["sim_s"])  # a fixed batch: slot-s = B x sim-s
+    o["route_sim_s_per_wall_s"] = old_route_s / o["wall_s"]
+    o["dead_fraction"] = 1.0 - old_route_s / (o["slots"] * o["sim_s"])  # a fixed batch: slot-s = B x sim-s
     differ = None
 
   def row(name, timing, note=""):
@@ -172,9 +194,15 @@ def main(argv=None) -> dict:
 
   print(f"{len(end_times)} episodes, {route_s:.0f} s of driving (end times {end_times.min():.0f} to {end_times.max():.0f} s), "
         f"chunk {t['chunk_s']:.1f} s; env-s/wall-s from the median chunk, the rest over the whole run:")
+  if args.old_checkpoint:
+    print(f"  old mode: {old_label}, {len(old_ends)} episodes, {old_route_s:.0f} s of driving "
+          f"(end times {old_ends.min():.0f} to {old_ends.max():.0f} s"
+          + (f", from {args.old_results})" if old_end_times is not None else ")"))
   row("old (slots=None)", o, "" if args.old == "full" else f"  (wall = {old_chunks} x median of {args.old_chunks} timed chunks)")
   row(f"new (slots={t['slots']})", t, f"  ({t['refills']} refills, widths {t['widths']})")
   speedup = o["wall_s"] / t["wall_s"]
+  if args.old_checkpoint:  # different episodes' lengths: compare the rates, not the wall times
+    speedup = t["route_sim_s_per_wall_s"] / o["route_sim_s_per_wall_s"]
   print(f"speedup of the evaluation (route-s per wall-s, new / old): {speedup:.2f}x"
         + ("" if differ is None else f";  episodes whose results differ between the modes: {differ}"))
   out = {"old": o, "new": t, "speedup": speedup, "episodes_differing": differ}
@@ -187,6 +215,29 @@ def main(argv=None) -> dict:
     print(f"  fused loop {split['fused_ms']:.1f} ms ({split['per_route_ms']:.1f} ms per slot)")
     out["split"] = split
   return out
+
+
+def _recorded_end_times(spec: str, suite, ratios, repeats: int, world: str):
+  """[episodes] end_time_s of one agent's entry in a results.json, refused unless its episodes are these."""
+  import json
+
+  import numpy as np
+
+  path, _, name = spec.rpartition(":")
+  if not path or not name:
+    raise SystemExit(f"--old_results wants FILE:AGENT, got {spec!r}")
+  with open(path) as f:
+    results = json.load(f)
+  if name not in results:
+    raise SystemExit(f"{path} has no agent {name!r}; it has {', '.join(sorted(results))}")
+  entry = results[name]
+  wanted = {"suite": suite.tag, "world": world, "mask_ratios": [float(r) for r in ratios], "repeats": repeats}
+  found = {"suite": entry["suite"]["tag"], "world": entry["world"], "mask_ratios": [float(r) for r in entry["mask_ratios"]],
+           "repeats": entry["repeats"]}
+  differ = [f"{k} {found[k]} (wanted {wanted[k]})" for k in wanted if found[k] != wanted[k]]
+  if differ:
+    raise SystemExit(f"{path}:{name} holds other episodes: {'; '.join(differ)}")
+  return np.array([r["end_time_s"] for r in entry["routes"]], float)
 
 
 if __name__ == "__main__":

@@ -34,6 +34,7 @@ from typing import Any, Protocol
 
 import jax
 
+
 class Agent(Protocol):
   """What a rollout needs of an agent (see the module docstring)."""
 
