@@ -219,24 +219,20 @@ def main(argv=None) -> dict:
 
 def _recorded_end_times(spec: str, suite, ratios, repeats: int, world: str):
   """[episodes] end_time_s of one agent's entry in a results.json, refused unless its episodes are these."""
-  import json
-
   import numpy as np
 
-  path, _, name = spec.rpartition(":")
-  if not path or not name:
-    raise SystemExit(f"--old_results wants FILE:AGENT, got {spec!r}")
-  with open(path) as f:
-    results = json.load(f)
-  if name not in results:
-    raise SystemExit(f"{path} has no agent {name!r}; it has {', '.join(sorted(results))}")
-  entry = results[name]
-  wanted = {"suite": suite.tag, "world": world, "mask_ratios": [float(r) for r in ratios], "repeats": repeats}
-  found = {"suite": entry["suite"]["tag"], "world": entry["world"], "mask_ratios": [float(r) for r in entry["mask_ratios"]],
-           "repeats": entry["repeats"]}
-  differ = [f"{k} {found[k]} (wanted {wanted[k]})" for k in wanted if found[k] != wanted[k]]
+  from mfjax.eval.report import episode_differences, read_agent_results
+
+  try:
+    name, entry = read_agent_results(spec)
+  except ValueError as error:
+    raise SystemExit(f"--old_results: {error}")
+  wanted = {"suite": {"tag": suite.tag, "seed": suite.seed}, "world": world, "repeats": repeats}
+  differ = episode_differences(entry, wanted)
+  if [float(r) for r in entry["mask_ratios"]] != [float(r) for r in ratios]:
+    differ.append(f"mask ratios {entry['mask_ratios']} vs {list(ratios)}")
   if differ:
-    raise SystemExit(f"{path}:{name} holds other episodes: {'; '.join(differ)}")
+    raise SystemExit(f"--old_results {spec} holds other episodes: {', '.join(differ)}")
   return np.array([r["end_time_s"] for r in entry["routes"]], float)
 
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from mfjax.eval.report import episode_differences, read_agent_results
 from mfjax.eval.stats import mean_ci, paired_difference_ci, per_route
 
 
@@ -43,15 +44,9 @@ def table(results: dict, agents: list[str], key: str, baseline: float, level: fl
 
 def versus_table(result: dict, name: str, other: dict, other_name: str, key: str, level: float, resamples: int) -> str:
   """Per mask ratio: both agents' means and mean(result - other) over shared routes, paired."""
-  def scenario(r):
-    suite = r.get("suite") or {}
-    return {"suite tag": suite.get("tag"), "suite seed": suite.get("seed"), "world": r.get("world"),
-            "repeats": r.get("repeats")}
-
-  mismatch = {k: (v, scenario(other)[k]) for k, v in scenario(result).items() if v != scenario(other)[k]}
+  mismatch = episode_differences(result, other)
   if mismatch:
-    raise ValueError(f"{name} and {other_name} were not scored on the same episodes: "
-                     + ", ".join(f"{k} {a!r} vs {b!r}" for k, (a, b) in mismatch.items()))
+    raise ValueError(f"{name} and {other_name} were not scored on the same episodes: " + ", ".join(mismatch))
   mine, theirs = per_route(result["routes"], key), per_route(other["routes"], key)
   shared = [r for r in mine if r in theirs]
   if not shared:
@@ -87,18 +82,11 @@ def main(argv=None) -> None:
   if args.versus is None:
     print(table(results, agents, args.key, args.baseline, args.level, args.resamples))
     return
-  path, sep, other_name = args.versus.rpartition(":")
-  if not sep or not path or not other_name:
-    parser.error(f"--versus wants FILE:AGENT, got {args.versus!r}")
   if len(agents) != 1:
     parser.error(f"--versus compares one agent: name it with --agent (this file holds {list(results)})")
-  with open(path) as f:
-    others = json.load(f)
-  if other_name not in others:
-    parser.error(f"no agent {other_name!r} in {path}; it holds {list(others)}")
   try:
-    print(versus_table(results[agents[0]], agents[0], others[other_name], other_name, args.key, args.level,
-                       args.resamples))
+    other_name, other = read_agent_results(args.versus)
+    print(versus_table(results[agents[0]], agents[0], other, other_name, args.key, args.level, args.resamples))
   except ValueError as error:
     parser.error(str(error))
 

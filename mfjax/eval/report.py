@@ -119,6 +119,31 @@ def run_closed_loop(agents: Sequence, suite: Suite, world="cpu", mask_ratios: Se
   return {"results": results, "table": table, "gifs": gifs, "out_dir": out_dir}
 
 
+def read_agent_results(spec: str) -> tuple[str, dict]:
+  """'FILE:AGENT' -> (AGENT, that agent's entry of a results.json `run_closed_loop` wrote); ValueError names the problem."""
+  path, sep, name = spec.rpartition(":")
+  if not sep or not path or not name:
+    raise ValueError(f"wanted FILE:AGENT, got {spec!r}")
+  with open(path) as f:
+    results = json.load(f)
+  if name not in results:
+    raise ValueError(f"no agent {name!r} in {path}; it holds {list(results)}")
+  return name, results[name]
+
+
+def episode_differences(a: dict, b: dict) -> list[str]:
+  """Where two agents' results entries were scored on other episodes ('field a vs b': suite tag and seed, world,
+  repeats); [] when on the same ones."""
+
+  def episodes(entry):
+    suite = entry.get("suite") or {}
+    return {"suite tag": suite.get("tag"), "suite seed": suite.get("seed"), "world": entry.get("world"),
+            "repeats": entry.get("repeats")}
+
+  x, y = episodes(a), episodes(b)
+  return [f"{k} {x[k]!r} vs {y[k]!r}" for k in x if x[k] != y[k]]
+
+
 def _jsonable(x):
   if isinstance(x, dict):
     return {str(k): _jsonable(v) for k, v in x.items()}
