@@ -66,7 +66,7 @@ def main(argv=None) -> str:
   waypoints = np.asarray(predictions.waypoints[0])
   title = (f"{label}, {suite.tag} route {args.route}: shared-ViT block {block}, head-averaged attention"
            + (f", {args.ratio:.0%} of tokens masked" if args.damage == "token" else "")
-           + f"; waypoints (m) {np.round(waypoints, 1).tolist()}")
+           + "\nwaypoints (x forward, y left, m): " + ", ".join(f"({x:.1f}, {y:.1f})" for x, y in waypoints))
   os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
   path = plot_attention(config, np.asarray(inputs.image[0]), np.asarray(inputs.lidar_bev[0]),
                         np.asarray(attention[0, block]), queries, args.out, title)

@@ -94,26 +94,31 @@ def plot_attention(config: Config, image: np.ndarray, lidar_bev: np.ndarray, att
   Args:
     image: [H, W, 3] in [0, 1]; lidar_bev: [S, S, 2] histogram; attention: [N, N] one block's map.
     queries: (modality, token row, token col) each; the query's own patch is outlined.
+
+  Each key patch is coloured by its weight over the panel's largest weight (inferno), with
+  opacity 0.9 * sqrt of that ratio, so unattended patches show the sensor underneath; the
+  panel's title gives its share of the query's attention, so panels compare by that share.
   """
   px = config.model.token_px
   attention = np.asarray(attention, np.float64)
   bev_gray = np.clip(np.asarray(lidar_bev).sum(-1), 0, 1)  # [S, S]
-  fig, axes = plt.subplots(len(queries), 2, figsize=(13, 3.2 * len(queries)),
+  fig, axes = plt.subplots(len(queries), 2, figsize=(13, 3.7 * len(queries)),
                            gridspec_kw={"width_ratios": [image.shape[1] / image.shape[0], 1.0]}, squeeze=False)
   for q, (modality, r, c) in enumerate(queries):
     row = attention[query_index(config, modality, r, c)]
     image_map, bev_map = split_row(config, row)
-    vmax = row.max()
     for k, (ax, base, amap, name) in enumerate(((axes[q, 0], image, image_map, "image"),
                                                  (axes[q, 1], bev_gray, bev_map, "bev"))):
       ax.imshow(base, cmap=None if base.ndim == 3 else "gray", interpolation="nearest")
-      overlay = np.kron(amap, np.ones((px, px)))  # each key's weight over its patch
-      ax.imshow(overlay, cmap="inferno", alpha=0.55, vmin=0.0, vmax=vmax, interpolation="nearest")
+      weight = np.kron(amap, np.ones((px, px))) / max(amap.max(), 1e-12)  # each key's weight, 1 = the panel's largest
+      overlay = plt.get_cmap("inferno")(weight)
+      overlay[..., 3] = 0.9 * np.sqrt(weight)  # unattended patches stay see-through
+      ax.imshow(overlay, interpolation="nearest")
       if name == modality:
         ax.add_patch(plt.Rectangle((c * px - 0.5, r * px - 0.5), px, px, fill=False, edgecolor="cyan", linewidth=2))
       share = amap.sum()
-      label = "range view (camera)" if name == "image" else "BEV (LiDAR histogram; forward is up)"
-      ax.set_title(f"query {modality}[{r},{c}] -> {label}: {100 * share:.0f} % of its attention", fontsize=9)
+      label = "range view (camera)" if name == "image" else "BEV (LiDAR)"
+      ax.set_title(f"query {modality}[{r},{c}] -> {label}\n{100 * share:.0f} % of its attention", fontsize=9)
       ax.set_xticks([])
       ax.set_yticks([])
   if title:
