@@ -85,3 +85,65 @@ def per_route(routes: Sequence[dict], key: str = "ds") -> dict[float, np.ndarray
     shape = (indices, counts)
     out[ratio] = np.array([np.mean(by_route[i]) for i in indices])
   return out
+
+
+def _check_matrix(x: np.ndarray, name: str) -> np.ndarray:
+  x = np.asarray(x, np.float64)
+  if x.ndim != 2 or x.shape[0] < 1 or x.shape[1] < 2:
+    raise ValueError(f"{name} must be [seeds >= 1, routes >= 2], got shape {x.shape}")
+  if not np.all(np.isfinite(x)):
+    raise ValueError(f"{name} must be finite")
+  return x
+
+
+def _spread_seeds(x: np.ndarray) -> np.ndarray:
+  """x with each seed's offset from the seeds' mean scaled by sqrt(k / (k - 1)) for k > 1 seeds, so the
+  bootstrap variance of the seed mean is the unbiased s^2 / k instead of (k - 1) / k of it."""
+  k = x.shape[0]
+  if k == 1:
+    return x
+  centre = x.mean(axis=0, keepdims=True)
+  return centre + (x - centre) * np.sqrt(k / (k - 1))
+
+
+def seeds_routes_difference_ci(a, b, level: float = 0.95, resamples: int = 10_000, seed: int = 0) -> Interval:
+  """mean(b) - mean(a) over training seeds and routes, a two-level percentile bootstrap paired over routes.
+
+  a: [seeds_a, routes], b: [seeds_b, routes]: each training seed's per-route
+  values (the mean over repeats), the same routes in the same order. Each
+  resample draws the routes with replacement (the same draw for a and b, so
+  the route-to-route spread they share cancels), then each row's seeds with
+  replacement, independently (training runs of two rows are not paired).
+  The interval thus covers both the traffic/route noise and the training-seed
+  noise. With k seeds a row's seed offsets are scaled by sqrt(k / (k - 1))
+  before resampling (a bootstrap of k values has (k - 1) / k of their
+  variance; at k = 3 the plain percentile interval covered 85 % instead of
+  95 % in `tests/eval/test_stats.py`'s simulation). With one seed per row it is `paired_difference_ci(a[0], b[0])`
+  exactly (the route draw comes first, from the same generator), and covers
+  only the former. `Interval.n` is the number of routes.
+  """
+  a, b = _check_matrix(a, "a"), _check_matrix(b, "b")
+  if a.shape[1] != b.shape[1]:
+    raise ValueError(f"paired values need the same routes: {a.shape[1]} and {b.shape[1]}")
+  if not 0.0 < level < 1.0:
+    raise ValueError(f"level must be in (0, 1), got {level}")
+  n = a.shape[1]
+  a, b = _spread_seeds(a), _spread_seeds(b)
+  rng = np.random.default_rng(seed)
+  routes = rng.integers(0, n, size=(resamples, n))
+  seeds_a = rng.integers(0, a.shape[0], size=(resamples, a.shape[0]))
+  seeds_b = rng.integers(0, b.shape[0], size=(resamples, b.shape[0]))
+  # mean over (drawn seeds x drawn routes) = mean over drawn seeds of each seed's mean over the drawn routes
+  route_means_a = np.take_along_axis(a[None], routes[:, None, :], axis=2).mean(axis=2)  # [resamples, seeds_a]
+  route_means_b = np.take_along_axis(b[None], routes[:, None, :], axis=2).mean(axis=2)
+  diffs = (np.take_along_axis(route_means_b, seeds_b, axis=1).mean(axis=1)
+           - np.take_along_axis(route_means_a, seeds_a, axis=1).mean(axis=1))
+  low, high = np.quantile(diffs, [(1 - level) / 2, (1 + level) / 2])
+  return Interval(float(b.mean() - a.mean()), float(low), float(high), int(n), level)
+
+
+def seeds_routes_mean_ci(x, level: float = 0.95, resamples: int = 10_000, seed: int = 0) -> Interval:
+  """mean(x) over seeds and routes (x: [seeds, routes]) with the two-level bootstrap of
+  `seeds_routes_difference_ci`; with one seed it is `mean_ci(x[0])` exactly."""
+  x = _check_matrix(x, "x")
+  return seeds_routes_difference_ci(np.zeros_like(x[:1]), x, level, resamples, seed)

@@ -91,3 +91,63 @@ def test_two_models_are_compared_paired_over_their_shared_routes(capsys, tmp_pat
   with pytest.raises(SystemExit):
     results_ci.main([str(new), "--agent", "model-b", "--versus", f"{old}:model-a"])
   assert "suite seed 1 vs 0" in capsys.readouterr().err
+
+
+def test_the_two_level_interval_with_one_seed_is_the_route_paired_interval():
+  from mfjax.eval.stats import seeds_routes_difference_ci, seeds_routes_mean_ci
+
+  rng = np.random.default_rng(3)
+  a = rng.normal(60, 20, size=(1, 12))
+  b = a + rng.normal(4, 6, size=(1, 12))
+  for two, one in ((seeds_routes_difference_ci(a, b, resamples=3000), paired_difference_ci(a[0], b[0], resamples=3000)),
+                   (seeds_routes_mean_ci(b, resamples=3000), mean_ci(b[0], resamples=3000))):
+    assert (two.mean, two.low, two.high) == pytest.approx((one.mean, one.low, one.high), rel=1e-12)
+    assert (two.n, two.level) == (one.n, one.level)
+  constant = seeds_routes_difference_ci(np.full((2, 5), 3.0), np.full((3, 5), 7.5))
+  assert (constant.mean, constant.low, constant.high) == (4.5, 4.5, 4.5)
+  with pytest.raises(ValueError, match="same routes"):
+    seeds_routes_difference_ci(np.zeros((2, 5)), np.zeros((2, 6)))
+  with pytest.raises(ValueError, match="seeds >= 1, routes >= 2"):
+    seeds_routes_mean_ci(np.zeros(5))
+
+
+def test_the_two_level_interval_against_a_plain_loop():
+  """The same draws (routes first, then each row's seeds) by a plain Python loop over resamples, each row's seed
+  offsets from its seed mean scaled by sqrt(k / (k - 1)) first."""
+  from mfjax.eval.stats import seeds_routes_difference_ci
+
+  rng = np.random.default_rng(4)
+  a0, b0 = rng.normal(50, 10, size=(3, 6)), rng.normal(55, 10, size=(2, 6))
+  a = a0.mean(0) + (a0 - a0.mean(0)) * np.sqrt(3 / 2)
+  b = b0.mean(0) + (b0 - b0.mean(0)) * np.sqrt(2 / 1)
+  gen = np.random.default_rng(0)
+  routes = gen.integers(0, 6, size=(500, 6))
+  sa, sb = gen.integers(0, 3, size=(500, 3)), gen.integers(0, 2, size=(500, 2))
+  diffs = [np.mean([b[s][routes[k]].mean() for s in sb[k]]) - np.mean([a[s][routes[k]].mean() for s in sa[k]])
+           for k in range(500)]
+  low, high = np.quantile(diffs, [0.025, 0.975])
+  ci = seeds_routes_difference_ci(a0, b0, resamples=500)
+  assert ci.mean == pytest.approx(b0.mean() - a0.mean())
+  assert (ci.low, ci.high) == (pytest.approx(low), pytest.approx(high))
+
+
+def test_the_two_level_interval_covers_seed_noise_that_the_route_interval_misses():
+  """Two rows with the same true score, 3 training seeds each whose offsets (std 8) dwarf the traffic noise
+  (std 2) around routes shared by both. Over 300 simulated studies the two-level 95 % interval of the
+  difference covers 0 at least 85 % of the time, and the route-only interval of the seed means (which ignores
+  the seeds) at most 70 %; both bounds were set before the first run from the design (3 seeds under-cover).
+  Measured: 0.853 for the plain two-level percentile interval, 0.913 with the sqrt(k / (k - 1)) seed
+  correction it now applies, 0.087 route-only."""
+  from mfjax.eval.stats import seeds_routes_difference_ci
+
+  rng = np.random.default_rng(5)
+  two_level, route_only = [], []
+  for _ in range(300):
+    routes = rng.normal(60, 15, size=12)
+    a = routes + rng.normal(0, 8, size=(3, 1)) + rng.normal(0, 2, size=(3, 12))
+    b = routes + rng.normal(0, 8, size=(3, 1)) + rng.normal(0, 2, size=(3, 12))
+    ci = seeds_routes_difference_ci(a, b, resamples=1000)
+    two_level.append(ci.low <= 0 <= ci.high)
+    flat = paired_difference_ci(a.mean(0), b.mean(0), resamples=1000)
+    route_only.append(flat.low <= 0 <= flat.high)
+  assert np.mean(two_level) >= 0.85 and np.mean(route_only) <= 0.70

@@ -51,6 +51,7 @@ HELP_MODULES = [
     "experiments.closed_loop",
     "experiments.bench_closed_loop",
     "experiments.variants",
+    "experiments.study",
 ]
 
 # `python -m NAME --help` for every NAME in one interpreter: runpy runs each module as __main__.

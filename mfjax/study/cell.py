@@ -1,0 +1,299 @@
+"""Running one cell of a study (a row at a seed): train its stages, evaluate, write its result file.
+
+    record = run_cell(study, study.cell("maskfuser-s0"))    # -> results/<study>/maskfuser-s0.json
+
+A cell's work lives in `runs/study/<study>/<cell>/` (out of git): `pretrain/`
+and `imitation/` training runs, `closed_loop/results.json`,
+`open_loop.json`, and `timing.json` (wall seconds per step of the cell,
+added to across resumes). Its record, `results/<study>/<cell>.json`, is
+written last, once, and is small enough to commit (`CELL_SCHEMA`): the
+study's spec of the row, the config of every stage, versions, git commit,
+machine, wall times, the training curves, every closed-loop episode and
+the open-loop metrics.
+
+Resuming is step by step: a stage whose run holds its final checkpoint is
+skipped, a stage with fewer steps continues from its latest checkpoint
+(`train_stage(resume=True)`), an evaluation whose file exists is read back.
+A finished record is never rewritten, and a record that does not parse is
+refused, not trusted. `RUN/run.lock` on the cell directory keeps a second
+runner off a cell while one works on it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import subprocess
+import time
+from collections.abc import Callable
+from importlib import metadata
+from typing import Any, Optional
+
+from mfjax.study.spec import Cell, Study
+
+CELL_SCHEMA = 1
+RUNS_ROOT = os.path.join("runs", "study")
+RESULTS_ROOT = "results"
+CURVE_POINTS = 200  # training-curve rows kept per stage in a record
+ROUTE_FIELDS = ("suite", "index", "town", "route", "mask_ratio", "repeat", "ds", "rc", "penalty", "status",
+                "end_time_s", "length_m", "infractions")
+
+
+class CellRecordError(ValueError):
+  """A cell's result file exists but cannot be used; the message names it."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Hooks:
+  """What a cell calls to train, load and evaluate (None: mfjax's own; tests pass stand-ins).
+
+  train_stage(config, stage, run_dir, resume=, init_from=, progress=) as `mfjax.train.loop.train_stage`;
+  load_model(run_dir) -> (config, params, label) as `mfjax.checkpoints.load_model`;
+  run_closed_loop(agents, suite, world, mask_ratios, repeats, out_dir, gif_routes, verbose=) as
+  `mfjax.eval.report.run_closed_loop` (writes out_dir/results.json);
+  open_loop(run_dir, suite, world, frames, mask_ratios, damage, cache_dir) -> {mode: {ratio: metrics}}.
+  """
+
+  train_stage: Optional[Callable] = None
+  load_model: Optional[Callable] = None
+  run_closed_loop: Optional[Callable] = None
+  open_loop: Optional[Callable] = None
+
+
+def cell_dir(study: Study, cell: Cell, runs_root: str = RUNS_ROOT) -> str:
+  return os.path.join(runs_root, study.name, cell.name)
+
+
+def record_path(study: Study, cell: Cell, results_root: str = RESULTS_ROOT) -> str:
+  return os.path.join(results_root, study.name, f"{cell.name}.json")
+
+
+def read_record(path: str) -> dict:
+  """A cell record, checked for its schema and keys; CellRecordError names what is wrong."""
+  try:
+    with open(path) as f:
+      record = json.load(f)
+  except json.JSONDecodeError as error:
+    raise CellRecordError(f"{path} is not valid JSON ({error}); move it away to rerun the cell") from None
+  missing = [k for k in ("schema", "study", "cell", "row", "seed", "closed_loop", "provenance") if k not in record]
+  if missing:
+    raise CellRecordError(f"{path} lacks {missing}; move it away to rerun the cell")
+  if record["schema"] != CELL_SCHEMA:
+    raise CellRecordError(f"{path} has schema {record['schema']}, this mfjax reads {CELL_SCHEMA}")
+  return record
+
+
+def write_new_json(path: str, data: Any) -> None:
+  """Writes JSON to `path` only if no file is there (a link from a complete temporary file: all or nothing)."""
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  tmp = f"{path}.{os.getpid()}.partial"
+  with open(tmp, "w") as f:
+    json.dump(data, f, indent=1)
+    f.flush()
+    os.fsync(f.fileno())
+  try:
+    os.link(tmp, path)
+  except FileExistsError:
+    raise FileExistsError(f"{path} exists; results are never overwritten") from None
+  finally:
+    os.unlink(tmp)
+
+
+def provenance() -> dict:
+  """Versions, git commit and machine of this process (where a record's numbers came from)."""
+  import jax
+
+  versions = {}
+  for name in ("mfjax", "jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "numpy", "brax"):
+    try:
+      versions[name] = metadata.version(name)
+    except metadata.PackageNotFoundError:
+      versions[name] = None
+  root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+  def git(*args):
+    try:
+      return subprocess.run(["git", "-C", root, *args], capture_output=True, text=True, timeout=10,
+                            check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+      return None
+
+  status = git("status", "--porcelain", "--untracked-files=no")
+  cpu = platform.processor()
+  try:
+    with open("/proc/cpuinfo") as f:
+      cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+  except OSError:
+    pass
+  device = jax.devices()[0]
+  return {"versions": versions, "git_commit": git("rev-parse", "HEAD"), "git_dirty": bool(status) if status is not None else None,
+          "machine": {"host": platform.node(), "cpu": cpu, "cpu_count": os.cpu_count(), "platform": device.platform,
+                      "device": device.device_kind, "num_devices": jax.device_count()},
+          "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+
+
+class _Timing:
+  """CELL/timing.json: wall seconds per step of the cell, summed over the processes that worked on it."""
+
+  def __init__(self, directory: str):
+    from mfjax.integrity import write_json_atomic
+
+    self.path, self._write = os.path.join(directory, "timing.json"), write_json_atomic
+    self.data = json.load(open(self.path)) if os.path.isfile(self.path) else {}
+
+  def add(self, key: str, seconds: float) -> None:
+    self.data[key] = self.data.get(key, 0.0) + seconds
+    self._write(self.path, self.data)
+
+
+def _curve(run_dir: str) -> list[dict]:
+  """RUN/metrics.jsonl thinned to at most CURVE_POINTS rows (the last one kept)."""
+  from mfjax.train.metrics import read_metrics
+
+  rows = read_metrics(os.path.join(run_dir, "metrics.jsonl"))
+  if len(rows) > CURVE_POINTS:
+    stride = -(-len(rows) // CURVE_POINTS)
+    rows = rows[::stride] + ([rows[-1]] if (len(rows) - 1) % stride else [])
+  return [{k: (round(v, 6) if isinstance(v, float) else v) for k, v in row.items()} for row in rows]
+
+
+def _stage_done(run_dir: str, steps: int) -> bool:
+  from mfjax.checkpoints import latest_complete_step
+
+  step, _ = latest_complete_step(os.path.join(run_dir, "checkpoints"))
+  return step is not None and step >= steps
+
+
+def train_cell(study: Study, cell: Cell, directory: str, timing: _Timing, log: Callable[[str], None],
+               hooks: Hooks = Hooks(), progress: bool = False) -> dict[str, str]:
+  """Trains the cell's stages (skipping finished ones); returns {stage: run directory}."""
+  from mfjax.configs import get_config
+
+  train_stage = hooks.train_stage
+  if train_stage is None:
+    from mfjax.train.loop import train_stage
+  runs = {}
+  for stage, steps in study.stage_steps(cell.row).items():
+    run_dir = os.path.join(directory, stage)
+    runs[stage] = run_dir
+    if os.path.isdir(run_dir) and _stage_done(run_dir, steps):
+      log(f"{cell.name}: {stage} done ({steps} steps)")
+      continue
+    config = get_config(study.config, cell.row.variant, study.overrides(cell.row, stage, cell.seed))
+    resume = os.path.isdir(run_dir)
+    log(f"{cell.name}: {stage}, {steps} steps" + (" (resuming)" if resume else ""))
+    start = time.perf_counter()
+    try:
+      train_stage(config, stage, run_dir, resume=resume, init_from=runs.get("pretrain") if stage == "imitation" else None,
+                  progress=progress)
+    finally:
+      timing.add(stage, time.perf_counter() - start)
+  return runs
+
+
+def _trim_result(result: dict) -> dict:
+  routes = [{k: r[k] for k in ROUTE_FIELDS if k in r} for r in result["routes"]]
+  return {"suite": result["suite"], "world": result["world"], "agent": result["agent"], "mask_ratios": result["mask_ratios"],
+          "repeats": result["repeats"], "summary": result["summary"], "routes": routes, "timing": result["timing"]}
+
+
+def evaluate_cell(study: Study, cell: Cell, runs: dict[str, str], directory: str, timing: _Timing,
+                  log: Callable[[str], None], hooks: Hooks = Hooks()) -> dict:
+  """The closed loop of the cell (every damage mode of the study; the expert at ratio 0): {mode: result}."""
+  out_dir = os.path.join(directory, "closed_loop")
+  path = os.path.join(out_dir, "results.json")
+  ev = study.evaluation
+  names = {}
+  if not os.path.isfile(path):
+    from mfjax.eval import ExpertAgent, get_suite, model_agent
+
+    run_closed_loop, load_model = hooks.run_closed_loop, hooks.load_model
+    if run_closed_loop is None:
+      from mfjax.eval.report import run_closed_loop
+    if load_model is None:
+      from mfjax.checkpoints import load_model
+    if cell.row.trained:
+      config, params, _ = load_model(runs["imitation"])
+      agents = [model_agent(config, params, name=cell.row.name + ("" if d == "patch" else f"-{d}"), damage=d)
+                for d in study.damage(cell.row)]
+      for agent in agents:
+        agent.check_ratios(list(ev.mask_ratios))
+    else:
+      agents = [ExpertAgent()]
+    log(f"{cell.name}: closed loop, {ev.suite} x {ev.repeats} repeats at {list(ev.mask_ratios)}")
+    start = time.perf_counter()
+    run_closed_loop(agents, get_suite(ev.suite), ev.world, list(ev.mask_ratios), ev.repeats, out_dir, (),
+                    verbose=False)
+    timing.add("closed_loop", time.perf_counter() - start)
+  with open(path) as f:
+    results = json.load(f)
+  if cell.row.trained:
+    names = {d: cell.row.name + ("" if d == "patch" else f"-{d}") for d in study.damage(cell.row)}
+  else:
+    names = {"none": next(iter(results))}
+  missing = [n for n in names.values() if n not in results]
+  if missing:
+    raise CellRecordError(f"{path} lacks agents {missing}; move {out_dir} away to rerun its evaluation")
+  return {mode: _trim_result(results[name]) for mode, name in names.items()}
+
+
+def open_loop_cell(study: Study, cell: Cell, runs: dict[str, str], directory: str, timing: _Timing,
+                   log: Callable[[str], None], hooks: Hooks = Hooks()) -> Optional[dict]:
+  """The open-loop proxy of a trained cell ({mode: per-ratio metrics}), or None when the study has none."""
+  ev = study.evaluation
+  if not cell.row.trained or ev.open_loop_frames == 0:
+    return None
+  evaluate_run = hooks.open_loop
+  if evaluate_run is None:
+    try:
+      from mfjax.eval.open_loop import evaluate_run
+    except ImportError:
+      raise RuntimeError(f"{cell.name}: the study asks for an open-loop proxy (evaluation.open_loop_frames="
+                         f"{ev.open_loop_frames}) but this mfjax has no mfjax.eval.open_loop; the cell's training "
+                         f"and closed loop are kept, rerun it with an mfjax that has one") from None
+  path = os.path.join(directory, "open_loop.json")
+  if not os.path.isfile(path):
+    log(f"{cell.name}: open-loop proxy, {ev.open_loop_frames} frames")
+    start = time.perf_counter()
+    result = evaluate_run(runs["imitation"], ev.suite, ev.world, ev.open_loop_frames, list(ev.mask_ratios),
+                                    list(study.damage(cell.row)), cache_dir=os.path.join(os.path.dirname(directory), "_frames"))
+    write_new_json(path, result)
+    timing.add("open_loop", time.perf_counter() - start)
+  with open(path) as f:
+    return json.load(f)
+
+
+def run_cell(study: Study, cell: Cell, runs_root: str = RUNS_ROOT, results_root: str = RESULTS_ROOT,
+             log: Callable[[str], None] = print, progress: bool = False, hooks: Hooks = Hooks()) -> dict:
+  """Trains and evaluates one cell unless its record exists; returns its record (see the module docstring)."""
+  from mfjax.configs import config_to_dict, get_config
+  from mfjax.train.run_lock import RunLock
+
+  path = record_path(study, cell, results_root)
+  if os.path.exists(path):
+    record = read_record(path)
+    log(f"{cell.name}: done ({path})")
+    return record
+  directory = cell_dir(study, cell, runs_root)
+  os.makedirs(directory, exist_ok=True)
+  with RunLock(directory):
+    timing = _Timing(directory)
+    runs = train_cell(study, cell, directory, timing, log, hooks, progress) if cell.row.trained else {}
+    closed = evaluate_cell(study, cell, runs, directory, timing, log, hooks)
+    open_ = open_loop_cell(study, cell, runs, directory, timing, log, hooks)
+    configs = {stage: config_to_dict(get_config(study.config, cell.row.variant, study.overrides(cell.row, stage, cell.seed)))
+               for stage in study.stage_steps(cell.row)}
+    record = {
+        "schema": CELL_SCHEMA, "study": study.name, "cell": cell.name, "row": cell.row.name, "seed": cell.seed,
+        "spec": {"row": dataclasses.asdict(cell.row), "config": study.config, "budget": study.stage_steps(cell.row),
+                 "set": list(study.set), "evaluation": dataclasses.asdict(study.evaluation)},
+        "configs": configs,
+        "training": {stage: _curve(run) for stage, run in runs.items()},
+        "closed_loop": closed, "open_loop": open_,
+        "wall_s": timing.data, "provenance": provenance(),
+    }
+    write_new_json(path, record)
+  log(f"{cell.name}: wrote {path}")
+  return record

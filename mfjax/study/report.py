@@ -1,0 +1,308 @@
+"""A study's tables and figures, from its committed cell records alone (`results/<study>/*.json`).
+
+    report = build_report(study, records)        # {'markdown': ..., 'figures': [...]}
+    write_report(study, "results")               # results/<study>/REPORT.md and figures/*.png
+
+What it shows, per damage mode of the study:
+- **Driving score** per row and mask ratio: the mean over training seeds of
+  each seed's DS (every route and repeat), the std over seeds (n = seeds;
+  "-" for one seed), and a 95 % interval from the two-level bootstrap of
+  `mfjax.eval.stats.seeds_routes_mean_ci` (routes, then seeds). RC and IS
+  beside it.
+- **Differences** of every row from the study's `reference` row, paired over
+  the shared routes: `seeds_routes_difference_ci`. With one seed per row an
+  interval covers the route and traffic noise only, never the spread
+  between training runs; the table says how many seeds each side has.
+- The **open-loop proxy** per row and ratio (mean +- std over seeds).
+- Figures: DS against the mask ratio with the 95 % intervals as error bars;
+  the training losses of every row per stage (each seed thin, the mean
+  over seeds thick), which for a study whose rows differ in the
+  pretraining mask ratio is the paper's mask-ratio convergence figure.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+from collections import defaultdict
+from collections.abc import Sequence
+from typing import Optional
+
+import numpy as np
+
+from mfjax.eval import stats
+from mfjax.study.cell import read_record
+from mfjax.study.spec import Study
+
+CURVE_TERMS = 6  # loss terms drawn per stage (total first)
+_NOT_LOSSES = {"step", "samples_per_s", "frames_per_s", "finite", "lr", "grad_norm", "update_norm"}
+
+
+def load_records(study: Study, results_root: str = "results") -> list[dict]:
+  """Every cell record of the study under results_root/<study>/, checked; ValueError names a stray one."""
+  records = [read_record(p) for p in sorted(glob.glob(os.path.join(results_root, study.name, "*.json")))]
+  names = {c.name for c in study.cells()}
+  for r in records:
+    if r["study"] != study.name or r["cell"] not in names:
+      raise ValueError(f"results/{study.name}/{r['cell']}.json is not a cell of study {study.name!r} as it is now "
+                       f"(its cells: {sorted(names)})")
+  return records
+
+
+def _by_row(records: Sequence[dict]) -> dict[str, list[dict]]:
+  rows = defaultdict(list)
+  for r in records:
+    rows[r["row"]].append(r)
+  for row in rows.values():
+    row.sort(key=lambda r: -1 if r["seed"] is None else r["seed"])
+  return rows
+
+
+def _modes(record: dict, mode: str) -> Optional[dict]:
+  """The closed-loop result of `mode` (the expert's one result serves every mode)."""
+  closed = record["closed_loop"]
+  return closed.get(mode) or (closed.get("none") if record["seed"] is None else None)
+
+
+def route_matrix(records: Sequence[dict], mode: str, ratio: float, key: str = "ds") -> Optional[np.ndarray]:
+  """[seeds, routes] of each record's per-route `key` (mean over repeats) at `ratio`, or None if none has it."""
+  out = []
+  for r in records:
+    result = _modes(r, mode)
+    if result is None:
+      continue
+    by_ratio = stats.per_route(result["routes"], key)
+    if float(ratio) in by_ratio:
+      out.append(by_ratio[float(ratio)])
+  if not out:
+    return None
+  if len({len(x) for x in out}) != 1:
+    raise ValueError(f"{mode} r={ratio}: the seeds of one row hold different numbers of routes")
+  return np.stack(out)
+
+
+def _ratios(study: Study, row_records: Sequence[dict]) -> list[float]:
+  return [0.0] if row_records and row_records[0]["seed"] is None else list(study.evaluation.mask_ratios)
+
+
+def _fmt_std(x: np.ndarray) -> str:
+  return f"{x.std(ddof=1):.1f}" if len(x) > 1 else "-"
+
+
+def _seed_means(records: Sequence[dict], mode: str, ratio: float, key: str) -> np.ndarray:
+  vals = []
+  for r in records:
+    result = _modes(r, mode)
+    if result is not None and str(float(ratio)) in result["summary"]:
+      vals.append(result["summary"][str(float(ratio))][key])
+  return np.asarray(vals, np.float64)
+
+
+def driving_table(study: Study, records: Sequence[dict], mode: str) -> str:
+  rows = _by_row(records)
+  lines = ["| row | paper | seeds | mask ratio | DS mean | DS std (seeds) | DS 95 % CI | RC | IS |",
+           "|---|---|---|---|---|---|---|---|---|"]
+  for spec in study.rows:
+    recs = rows.get(spec.name, [])
+    if not recs:
+      lines.append(f"| {spec.name} | {spec.paper} | 0 | - | not run | | | | |")
+      continue
+    for ratio in _ratios(study, recs):
+      matrix = route_matrix(recs, mode, ratio)
+      if matrix is None:
+        continue
+      ds, rc, is_ = (_seed_means(recs, mode, ratio, k) for k in ("ds", "rc", "penalty"))
+      ci = stats.seeds_routes_mean_ci(matrix)
+      lines.append(f"| {spec.name} | {spec.paper} | {len(ds)} | {ratio:g} | {ds.mean():.1f} | {_fmt_std(ds)} | "
+                   f"[{ci.low:.1f}, {ci.high:.1f}] | {rc.mean():.1f} | {is_.mean():.3f} |")
+  return "\n".join(lines)
+
+
+def difference_table(study: Study, records: Sequence[dict], mode: str) -> str:
+  rows = _by_row(records)
+  ref = study.reference
+  if not ref or ref not in rows:
+    return f"(no differences: the reference row {ref!r} has no results)"
+  lines = [f"| row minus {ref} | mask ratio | seeds (row / {ref}) | DS difference | 95 % CI | routes |",
+           "|---|---|---|---|---|---|"]
+  for spec in study.rows:
+    if spec.name == ref or spec.name not in rows:
+      continue
+    for ratio in _ratios(study, rows[spec.name]):
+      a, b = route_matrix(rows[ref], mode, ratio), route_matrix(rows[spec.name], mode, ratio)
+      if a is None or b is None:
+        continue
+      ci = stats.seeds_routes_difference_ci(a, b)
+      lines.append(f"| {spec.name} | {ratio:g} | {len(b)} / {len(a)} | {ci.mean:+.1f} | [{ci.low:+.1f}, {ci.high:+.1f}] | "
+                   f"{ci.n} |")
+  return "\n".join(lines)
+
+
+def open_loop_table(study: Study, records: Sequence[dict], mode: str) -> Optional[str]:
+  rows = _by_row(records)
+  found = [(spec, rows[spec.name]) for spec in study.rows
+           if spec.name in rows and any((r.get("open_loop") or {}).get(mode) for r in rows[spec.name])]
+  if not found:
+    return None
+  metrics = None
+  lines = []
+  for spec, recs in found:
+    per_seed = [r["open_loop"][mode] for r in recs if (r.get("open_loop") or {}).get(mode)]
+    for ratio in study.evaluation.mask_ratios:
+      entries = [p[str(float(ratio))] for p in per_seed if str(float(ratio)) in p]
+      if not entries:
+        continue
+      if metrics is None:
+        metrics = [k for k, v in entries[0].items() if isinstance(v, (int, float))]
+        lines += ["| row | seeds | mask ratio | " + " | ".join(metrics) + " |", "|---|---|---|" + "---|" * len(metrics)]
+      cells = []
+      for m in metrics:
+        x = np.asarray([e[m] for e in entries], np.float64)
+        cells.append(f"{x.mean():.3f}" + (f" +- {x.std(ddof=1):.3f}" if len(x) > 1 else ""))
+      lines.append(f"| {spec.name} | {len(entries)} | {ratio:g} | " + " | ".join(cells) + " |")
+  return "\n".join(lines)
+
+
+def plot_ds_vs_ratio(study: Study, records: Sequence[dict], mode: str, path: str) -> str:
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  rows = _by_row(records)
+  fig, ax = plt.subplots(figsize=(6.4, 4.2))
+  for k, spec in enumerate(study.rows):
+    recs = rows.get(spec.name)
+    if not recs:
+      continue
+    if recs[0]["seed"] is None:
+      m = route_matrix(recs, mode, 0.0)
+      if m is not None:
+        ax.axhline(m.mean(), color="gray", linestyle="--", linewidth=1, label=f"{spec.name} (r = 0)")
+      continue
+    xs, ys, lo, hi = [], [], [], []
+    for ratio in study.evaluation.mask_ratios:
+      m = route_matrix(recs, mode, ratio)
+      if m is None:
+        continue
+      ci = stats.seeds_routes_mean_ci(m)
+      xs.append(ratio), ys.append(ci.mean), lo.append(ci.mean - ci.low), hi.append(ci.high - ci.mean)
+    n = len(recs)
+    ax.errorbar(np.asarray(xs) + 0.006 * (k - len(study.rows) / 2), ys, yerr=[lo, hi], marker="o", capsize=3,
+                label=f"{spec.name} ({n} seed{'s' if n > 1 else ''})")
+  ax.set_xlabel(f"mask ratio ({mode} damage)")
+  ax.set_ylabel("driving score")
+  ax.set_title(f"study {study.name}: DS vs damage, 95 % bootstrap CI (routes x seeds)", fontsize=9)
+  ax.set_ylim(0, 105)
+  ax.grid(alpha=0.3)
+  ax.legend(fontsize=8)
+  fig.tight_layout()
+  fig.savefig(path, dpi=110)
+  plt.close(fig)
+  return path
+
+
+def _terms(curves: Sequence[Sequence[dict]]) -> list[str]:
+  names = []
+  for curve in curves:
+    for row in curve:
+      names += [k for k, v in row.items() if k not in _NOT_LOSSES and isinstance(v, (int, float)) and k not in names]
+  names.sort(key=lambda k: (k != "total", k))
+  return names[:CURVE_TERMS]
+
+
+def plot_training(study: Study, records: Sequence[dict], stage: str, path: str) -> Optional[str]:
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  rows = _by_row(records)
+  curves = {name: [r["training"][stage] for r in recs if r.get("training", {}).get(stage)] for name, recs in rows.items()}
+  curves = {k: v for k, v in curves.items() if v}
+  if not curves:
+    return None
+  terms = _terms([c for v in curves.values() for c in v])
+  cols = min(3, len(terms))
+  fig, axes = plt.subplots(-(-len(terms) // cols), cols, figsize=(4.2 * cols, 3.0 * -(-len(terms) // cols)), squeeze=False)
+  colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+  for t, term in enumerate(terms):
+    ax = axes[t // cols, t % cols]
+    for k, (name, runs) in enumerate(curves.items()):
+      colour = colours[k % len(colours)]
+      series = [(np.array([r["step"] for r in c if term in r]), np.array([r[term] for r in c if term in r])) for c in runs]
+      for steps, values in series:
+        ax.plot(steps, values, color=colour, linewidth=0.6, alpha=0.5)
+      if len(series) > 1 and len({len(s) for s, _ in series}) == 1 and len(series[0][0]):
+        ax.plot(series[0][0], np.mean([v for _, v in series], axis=0), color=colour, linewidth=1.8, label=name)
+      else:
+        ax.plot([], [], color=colour, label=name)
+    ax.set_title(term, fontsize=9)
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.grid(alpha=0.3)
+  for t in range(len(terms), axes.size):
+    axes.flat[t].axis("off")
+  axes[0, 0].legend(fontsize=7)
+  fig.suptitle(f"study {study.name}: {stage} losses (thin: each seed; thick: mean over seeds)", fontsize=10)
+  fig.tight_layout()
+  fig.savefig(path, dpi=100)
+  plt.close(fig)
+  return path
+
+
+def build_report(study: Study, records: Sequence[dict], figures_dir: Optional[str] = None) -> dict:
+  """{'markdown': the report, 'figures': PNG paths} (figures only when `figures_dir` is given)."""
+  rows = _by_row(records)
+  done = sum(len(v) for v in rows.values())
+  lines = [f"# Study `{study.name}`", "", study.description.strip(), "",
+           f"Preset `{study.config}`; budget {study.pretrain_steps} pretraining + {study.imitation_steps} imitation "
+           f"steps per row (rows without pretraining: {study.pretrain_steps + study.imitation_steps} imitation steps); "
+           f"closed loop on `{study.evaluation.suite}` in the `{study.evaluation.world}` world, "
+           f"{study.evaluation.repeats} repeats, mask ratios {list(study.evaluation.mask_ratios)}. "
+           f"Cells finished: {done} of {len(study.cells())}.", ""]
+  machines = sorted({(r["provenance"]["machine"]["cpu"], r["provenance"]["machine"]["device"]) for r in records})
+  commits = sorted({(r["provenance"]["git_commit"] or "?")[:10] for r in records})
+  lines += [f"Machines: {'; '.join(f'{c} ({d})' for c, d in machines) or '-'}. Commits: {', '.join(commits) or '-'}.", ""]
+  if any(len([r for r in recs if r["seed"] is not None]) == 1 for recs in rows.values()):
+    lines += ["Rows with one seed are anecdotes: their intervals cover route and traffic noise, not the spread "
+              "between training runs.", ""]
+  figures = []
+  if figures_dir:
+    os.makedirs(figures_dir, exist_ok=True)
+  for mode in study.evaluation.damage:
+    lines += [f"## Damage `{mode}`", "", "### Driving score", "", driving_table(study, records, mode), "",
+              "### Paired differences", "", difference_table(study, records, mode), ""]
+    ol = open_loop_table(study, records, mode)
+    if ol:
+      lines += ["### Open-loop proxy", "", ol, ""]
+    if figures_dir and records:
+      figures.append(plot_ds_vs_ratio(study, records, mode, os.path.join(figures_dir, f"ds_vs_ratio_{mode}.png")))
+      lines += [f"![DS vs mask ratio, {mode}](figures/ds_vs_ratio_{mode}.png)", ""]
+  if figures_dir:
+    for stage in ("pretrain", "imitation"):
+      fig = plot_training(study, records, stage, os.path.join(figures_dir, f"training_{stage}.png"))
+      if fig:
+        figures.append(fig)
+        lines += [f"![{stage} losses](figures/training_{stage}.png)", ""]
+  wall = defaultdict(list)
+  for r in records:
+    for k, v in r.get("wall_s", {}).items():
+      wall[k].append(v)
+  if wall:
+    lines += ["Wall time per cell (median s): " + ", ".join(f"{k} {np.median(v):.0f}" for k, v in wall.items()), ""]
+  return {"markdown": "\n".join(lines), "figures": figures}
+
+
+def write_report(study: Study, results_root: str = "results") -> dict:
+  """Writes results_root/<study>/REPORT.md and figures/ from the records there; returns build_report's dict."""
+  records = load_records(study, results_root)
+  out_dir = os.path.join(results_root, study.name)
+  figures_dir = os.path.join(out_dir, "figures")
+  os.makedirs(figures_dir, exist_ok=True)
+  report = build_report(study, records, figures_dir)
+  tmp = os.path.join(out_dir, ".REPORT.md.partial")
+  with open(tmp, "w") as f:
+    f.write(report["markdown"])
+  os.replace(tmp, os.path.join(out_dir, "REPORT.md"))
+  return report

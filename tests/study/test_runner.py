@@ -1,0 +1,180 @@
+"""The study runner's bookkeeping, with stand-ins for training and evaluation (no compiles): what runs, what is
+skipped or resumed, what is written, and what is refused."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from mfjax.configs import get_config
+from mfjax.eval import stats
+from mfjax.study import CellRecordError, Hooks, build_report, parse_study, read_record, record_path, run_cell
+from mfjax.study.cell import write_new_json
+from mfjax.train.run_lock import RunLockedError
+
+ROUTES = 4
+
+
+def _study(**changes):
+  data = {"name": "t", "config": "tiny", "seeds": [0, 1], "pretrain_steps": 4, "imitation_steps": 6,
+          "reference": "maskfuser", "evaluation": {"suite": "smoke", "world": "tiny", "repeats": 2,
+                                                   "mask_ratios": [0.0, 0.5], "damage": ["patch", "token"],
+                                                   "open_loop_frames": 8},
+          "rows": [{"name": "expert", "variant": "expert"}, {"name": "maskfuser"},
+                   {"name": "transfuser", "variant": "transfuser", "pretrain": False}]}
+  data.update(changes)
+  return parse_study(data)
+
+
+def _ds(agent: str, ratio: float, index: int, repeat: int) -> float:
+  """A made-up score per episode, known to the assertions."""
+  base = {"expert": 100.0, "maskfuser": 80.0, "transfuser": 60.0}[agent.split("-")[0]]
+  return base - 40.0 * ratio - 3.0 * index + repeat
+
+
+class Fakes:
+  """Stand-ins that record their calls and write what the real ones write (checkpoints, results.json)."""
+
+  def __init__(self, fail_stage=None):
+    self.calls, self.fail_stage, self.seed_of = [], fail_stage, {}
+
+  def train_stage(self, config, stage, run_dir, resume=False, init_from=None, progress=False):
+    self.calls.append(("train", stage, run_dir, resume, init_from, config.train.steps, config.train.seed))
+    os.makedirs(run_dir, exist_ok=True)
+    steps = [config.train.steps // 2] if self.fail_stage == stage else [config.train.steps // 2, config.train.steps]
+    with open(os.path.join(run_dir, "metrics.jsonl"), "a") as f:
+      for step in steps:
+        f.write(json.dumps({"step": step, "total": 1.0 / step, "waypoints": 2.0 / step, "samples_per_s": 5.0}) + "\n")
+        os.makedirs(os.path.join(run_dir, "checkpoints", str(step), "state"), exist_ok=True)
+        open(os.path.join(run_dir, "checkpoints", str(step), "_CHECKPOINT_METADATA"), "w").close()
+    if self.fail_stage == stage:
+      self.fail_stage = None
+      raise KeyboardInterrupt("killed")
+    self.seed_of[run_dir] = config.train.seed
+
+  def load_model(self, run_dir):
+    self.calls.append(("load", run_dir))
+    return get_config("tiny"), None, "x"
+
+  def run_closed_loop(self, agents, suite, world, ratios, repeats, out_dir, gifs, verbose=False):
+    self.calls.append(("closed_loop", tuple(a.name for a in agents), tuple(ratios), repeats))
+    results = {}
+    for agent in agents:
+      mine = [0.0] if agent.name == "expert" else ratios
+      routes = [{"suite": suite.tag, "index": i, "town": 0, "route": i, "mask_ratio": r, "repeat": k,
+                 "ds": _ds(agent.name, r, i, k), "rc": 100.0, "penalty": 1.0, "status": "completed"}
+                for r in mine for k in range(repeats) for i in range(ROUTES)]
+      summary = {str(float(r)): {k: float(np.mean([x[k] for x in routes if x["mask_ratio"] == r]))
+                                 for k in ("ds", "rc", "penalty")} for r in mine}
+      results[agent.name] = {"suite": {"tag": suite.tag}, "world": world, "agent": {"name": agent.name},
+                             "mask_ratios": mine, "repeats": repeats, "summary": summary, "routes": routes,
+                             "timing": {"wall_s": 1.0}}
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, "results.json"), "w") as f:
+      json.dump(results, f)
+
+  def open_loop(self, run_dir, suite, world, frames, ratios, damage, cache_dir):
+    self.calls.append(("open_loop", run_dir, tuple(damage)))
+    return {d: {str(float(r)): {"waypoint_l1_m": 1.0 + r} for r in ratios} for d in damage}
+
+  def hooks(self):
+    return Hooks(self.train_stage, self.load_model, self.run_closed_loop, self.open_loop)
+
+
+def _run_all(study, tmp_path, fakes):
+  return [run_cell(study, c, str(tmp_path / "runs"), str(tmp_path / "results"), log=lambda m: None,
+                   hooks=fakes.hooks()) for c in study.cells()]
+
+
+def test_a_study_runs_every_cell_once_and_a_rerun_skips_them(tmp_path):
+  study, fakes = _study(), Fakes()
+  records = _run_all(study, tmp_path, fakes)
+  assert [r["cell"] for r in records] == ["expert", "maskfuser-s0", "maskfuser-s1", "transfuser-s0", "transfuser-s1"]
+  trains = [c for c in fakes.calls if c[0] == "train"]
+  runs = str(tmp_path / "runs" / "t")
+  assert trains == [
+      ("train", "pretrain", f"{runs}/maskfuser-s0/pretrain", False, None, 4, 0),
+      ("train", "imitation", f"{runs}/maskfuser-s0/imitation", False, f"{runs}/maskfuser-s0/pretrain", 6, 0),
+      ("train", "pretrain", f"{runs}/maskfuser-s1/pretrain", False, None, 4, 1),
+      ("train", "imitation", f"{runs}/maskfuser-s1/imitation", False, f"{runs}/maskfuser-s1/pretrain", 6, 1),
+      ("train", "imitation", f"{runs}/transfuser-s0/imitation", False, None, 10, 0),
+      ("train", "imitation", f"{runs}/transfuser-s1/imitation", False, None, 10, 1),
+  ]
+  closed = [c for c in fakes.calls if c[0] == "closed_loop"]
+  assert closed[0] == ("closed_loop", ("expert",), (0.0, 0.5), 2)
+  assert closed[1] == ("closed_loop", ("maskfuser", "maskfuser-token"), (0.0, 0.5), 2)
+  assert closed[3] == ("closed_loop", ("transfuser",), (0.0, 0.5), 2)  # no token damage without joint tokens
+  record = read_record(record_path(study, study.cell("maskfuser-s1"), str(tmp_path / "results")))
+  assert record["seed"] == 1 and set(record["closed_loop"]) == {"patch", "token"}
+  assert record["configs"]["imitation"]["train"]["seed"] == 1 and record["configs"]["pretrain"]["train"]["steps"] == 4
+  assert [row["step"] for row in record["training"]["imitation"]] == [3, 6]
+  assert record["open_loop"]["token"]["0.5"]["waypoint_l1_m"] == 1.5
+  assert set(record["wall_s"]) == {"pretrain", "imitation", "closed_loop", "open_loop"}
+  assert record["provenance"]["versions"]["jax"] and record["provenance"]["machine"]["cpu_count"] >= 1
+  fakes.calls.clear()
+  _run_all(study, tmp_path, fakes)
+  assert fakes.calls == []  # every record exists: nothing is trained or evaluated again
+
+
+def test_a_killed_cell_resumes_its_stage_and_skips_what_finished(tmp_path):
+  study = _study(rows=[{"name": "maskfuser"}], seeds=[0])
+  cell = study.cell("maskfuser-s0")
+  fakes = Fakes(fail_stage="imitation")
+  with pytest.raises(KeyboardInterrupt):
+    run_cell(study, cell, str(tmp_path / "runs"), str(tmp_path / "results"), log=lambda m: None, hooks=fakes.hooks())
+  assert not os.path.exists(record_path(study, cell, str(tmp_path / "results")))
+  fakes.calls.clear()
+  run_cell(study, cell, str(tmp_path / "runs"), str(tmp_path / "results"), log=lambda m: None, hooks=fakes.hooks())
+  trains = [c for c in fakes.calls if c[0] == "train"]
+  assert len(trains) == 1 and trains[0][1] == "imitation" and trains[0][3] is True  # pretrain skipped, imitation resumed
+
+
+def test_a_corrupt_record_is_refused_and_kept_and_records_are_never_overwritten(tmp_path):
+  study = _study(rows=[{"name": "expert", "variant": "expert"}], reference="")
+  cell = study.cell("expert")
+  path = record_path(study, cell, str(tmp_path / "results"))
+  os.makedirs(os.path.dirname(path))
+  with open(path, "w") as f:
+    f.write('{"schema": 1, "study": "t"')
+  with pytest.raises(CellRecordError, match="not valid JSON"):
+    run_cell(study, cell, str(tmp_path / "runs"), str(tmp_path / "results"), log=lambda m: None, hooks=Fakes().hooks())
+  assert open(path).read() == '{"schema": 1, "study": "t"'
+  with pytest.raises(FileExistsError, match="never overwritten"):
+    write_new_json(path, {"a": 1})
+  assert open(path).read() == '{"schema": 1, "study": "t"' and os.listdir(os.path.dirname(path)) == ["expert.json"]
+
+
+def test_a_cell_in_use_is_refused(tmp_path):
+  """A live process (here this test's parent) holds the cell's lock: the runner refuses, naming it."""
+  import socket
+
+  study = _study(rows=[{"name": "expert", "variant": "expert"}], reference="")
+  directory = tmp_path / "runs" / "t" / "expert"
+  directory.mkdir(parents=True)
+  (directory / "run.lock").write_text(json.dumps({"pid": os.getppid(), "host": socket.gethostname(), "started": "x"}))
+  fakes = Fakes()
+  with pytest.raises(RunLockedError, match=f"in use by pid {os.getppid()}"):
+    run_cell(study, study.cell("expert"), str(tmp_path / "runs"), str(tmp_path / "results"), log=lambda m: None,
+             hooks=fakes.hooks())
+  assert fakes.calls == []
+
+
+def test_the_report_tables_agree_with_numpy_on_the_records(tmp_path):
+  study, fakes = _study(), Fakes()
+  records = _run_all(study, tmp_path, fakes)
+  report = build_report(study, records, str(tmp_path / "figures"))
+  text = report["markdown"]
+  # maskfuser at r = 0.5: every seed's DS is the mean of _ds over routes and repeats (the fakes ignore the seed)
+  ds = np.mean([_ds("maskfuser", 0.5, i, k) for i in range(ROUTES) for k in range(2)])
+  assert f"| maskfuser |  | 2 | 0.5 | {ds:.1f} | 0.0 |" in text
+  # transfuser minus maskfuser, paired over the 4 routes, 2 seeds each (identical, so the seed level adds nothing)
+  per_route = lambda a: np.array([np.mean([_ds(a, 0.0, i, k) for k in range(2)]) for i in range(ROUTES)])
+  ci = stats.paired_difference_ci(per_route("maskfuser"), per_route("transfuser"))
+  assert f"| transfuser | 0 | 2 / 2 | {ci.mean:+.1f} | [{ci.low:+.1f}, {ci.high:+.1f}] | 4 |" in text
+  assert "| expert |  | 1 | 0 |" in text and "## Damage `token`" in text
+  assert "| transfuser |" not in text.split("## Damage `token`")[1].split("### Paired")[0]  # no token row for it
+  assert "waypoint_l1_m" in text
+  assert sorted(os.path.basename(p) for p in report["figures"]) == [
+      "ds_vs_ratio_patch.png", "ds_vs_ratio_token.png", "training_imitation.png", "training_pretrain.png"]
+  assert all(os.path.getsize(p) > 10_000 for p in report["figures"])

@@ -1,0 +1,74 @@
+"""Study files: every committed study loads, gives every row one budget, and a bad file is named."""
+
+import os
+
+import pytest
+
+from mfjax.study import StudyError, load_study, parse_study, study_names
+from mfjax.study.spec import STUDIES_DIR
+
+
+def _minimal(**changes):
+  data = {"name": "t", "config": "tiny", "seeds": [0, 1], "pretrain_steps": 4, "imitation_steps": 6,
+          "reference": "maskfuser", "evaluation": {"suite": "smoke", "world": "tiny", "repeats": 1,
+                                                   "mask_ratios": [0.0, 0.5], "damage": ["patch", "token"]},
+          "rows": [{"name": "expert", "variant": "expert"}, {"name": "maskfuser"},
+                   {"name": "transfuser", "variant": "transfuser", "pretrain": False, "seeds": [1]}]}
+  data.update(changes)
+  return data
+
+
+def test_every_committed_study_loads_and_spends_one_budget_on_every_row():
+  names = study_names()
+  assert {"main", "damage", "fusion", "pretrain", "smoke"} <= set(names)
+  for name in names:
+    study = load_study(name)
+    totals = {sum(study.stage_steps(r).values()) for r in study.rows if r.trained}
+    assert totals == {study.pretrain_steps + study.imitation_steps}, name
+    assert study.reference in [r.name for r in study.rows], name
+    assert len({c.name for c in study.cells()}) == len(study.cells()), name
+
+
+def test_cells_seeds_overrides_and_damage_per_row():
+  study = parse_study(_minimal())
+  assert [c.name for c in study.cells()] == ["expert", "maskfuser-s0", "maskfuser-s1", "transfuser-s1"]
+  assert [c.name for c in study.cells(rows=["maskfuser"], seeds=[1])] == ["maskfuser-s1"]
+  maskfuser, transfuser = study.row("maskfuser"), study.row("transfuser")
+  assert study.stage_steps(maskfuser) == {"pretrain": 4, "imitation": 6}
+  assert study.stage_steps(transfuser) == {"imitation": 10}  # no pretraining: the whole budget on imitation
+  assert study.overrides(maskfuser, "imitation", 1)[-2:] == ["train.steps=6", "train.seed=1"]
+  assert study.damage(maskfuser) == ("patch", "token")
+  assert study.damage(transfuser) == ("patch",)  # TransFuser has no joint tokens to mask
+  assert study.damage(study.row("expert")) == ()
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"rows": [{"name": "a", "variant": "nope"}]}, "variant 'nope'"),
+    ({"rows": [{"name": "a", "colour": 1}]}, "unknown field.*colour"),
+    ({"reference": "nobody"}, "reference 'nobody'"),
+    ({"config": "huge"}, "config 'huge'"),
+    ({"evaluation": {"suite": "nowhere"}}, "evaluation.suite 'nowhere'"),
+    ({"evaluation": {"mask_ratios": [1.0]}}, "mask_ratios"),
+    ({"evaluation": {"damage": ["smudge"]}}, "smudge"),
+    ({"rows": [{"name": "a", "set": ["model.vit_layers='x'"]}]}, "row 'a' pretrain: override model.vit_layers"),
+    ({"rows": [{"name": "a", "seeds": [7]}]}, "seeds \\(7,\\) must be a non-empty subset"),
+    ({"rows": [{"name": "a"}, {"name": "a"}]}, "row names repeat"),
+    ({"pretrain_steps": 0}, "pretrains but pretrain_steps is 0"),
+])
+def test_a_bad_study_is_refused_naming_the_field(change, message):
+  data = _minimal(**change)
+  if "reference" not in change and "rows" in change:
+    data["reference"] = ""
+  with pytest.raises(StudyError, match=message):
+    parse_study(data, "t.toml")
+
+
+def test_a_study_file_must_parse_and_match_its_name(tmp_path):
+  (tmp_path / "broken.toml").write_text("name = [unclosed\n")
+  with pytest.raises(StudyError, match="not valid TOML"):
+    load_study(str(tmp_path / "broken.toml"))
+  (tmp_path / "other.toml").write_text(open(os.path.join(STUDIES_DIR, "smoke.toml")).read())
+  with pytest.raises(StudyError, match="must match the file name"):
+    load_study(str(tmp_path / "other.toml"))
+  with pytest.raises(FileNotFoundError, match="studies: .*main"):
+    load_study("no_such_study")
