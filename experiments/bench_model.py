@@ -4,6 +4,7 @@
     python -m experiments.bench_model --presets cpu --batch 16
     python -m experiments.bench_model --variants                  # every row of mfjax.configs.VARIANTS, cpu + paper
     python -m experiments.bench_model --variants maskfuser transfuser --presets cpu
+    python -m experiments.bench_model --variants --presets paper --variant_batches 1
 
 With --variants (none named = all), one table instead, per preset and
 variant: parameters of the driving path and in total (with the MAE decoder;
@@ -108,6 +109,7 @@ def main() -> None:
   parser.add_argument("--variants", nargs="*", default=None, help="variant table mode: these variants (none = all)")
   parser.add_argument("--batch", type=int, default=0, help="batch size (default: 16 for cpu/tiny, 1 for paper)")
   parser.add_argument("--repeats", type=int, default=5, help="timed calls per case (median reported)")
+  parser.add_argument("--variant_batches", default="1,16", help="--variants: the batch sizes timed (default 1,16)")
   args = parser.parse_args()
   if args.variants is not None:
     from mfjax.configs import VARIANTS
@@ -115,10 +117,13 @@ def main() -> None:
     unknown = [v for v in args.variants if v not in VARIANTS]
     if unknown:
       parser.error(f"unknown variants {unknown}; choose from {', '.join(VARIANTS)}")
-    print(f"devices: {jax.devices()}; driving forward, random weights, median of {args.repeats} calls")
-    print(_variant_header((1, 16)))
+    peak = benchmarking.matmul_peak_flops()
+    print(f"devices: {jax.devices()}; fp32 matmul peak (2048^2, median): {peak / 1e9:.1f} GFLOP/s; "
+          f"driving forward, random weights, median of {args.repeats} calls")
+    batches = tuple(int(b) for b in args.variant_batches.split(","))
+    print(_variant_header(batches))
     for name in args.presets.split(","):
-      bench_variants(name, args.variants or None, args.repeats)
+      bench_variants(name, args.variants or None, args.repeats, batches)
     return
   peak = benchmarking.matmul_peak_flops()
   print(f"devices: {jax.devices()}  fp32 matmul peak (2048^2, median): {peak / 1e9:.1f} GFLOP/s")

@@ -46,7 +46,30 @@ def load_records(study: Study, results_root: str = "results") -> list[dict]:
     if r["study"] != study.name or r["cell"] not in names:
       raise ValueError(f"results/{study.name}/{r['cell']}.json is not a cell of study {study.name!r} as it is now "
                        f"(its cells: {sorted(names)})")
+    changed = recipe_differences(study, r)
+    if changed:
+      raise ValueError(f"results/{study.name}/{r['cell']}.json was made with another recipe than "
+                       f"studies/{study.name}.toml holds now ({'; '.join(changed)}); move it away or restore the file")
   return records
+
+
+_RECIPE_ROW_FIELDS = ("variant", "pretrain", "set", "pretrain_set", "imitation_set")
+
+
+def recipe_differences(study: Study, record: dict) -> list[str]:
+  """What of a cell's recipe (budget, preset, overrides, evaluation, the row's training fields) the study file
+  now says otherwise than the record, as 'field: record -> now'."""
+  import dataclasses
+  import json
+
+  row = study.row(record["row"])
+  spec = record["spec"]
+  now = {"config": study.config, "budget": study.stage_steps(row), "set": list(study.set),
+         "evaluation": json.loads(json.dumps(dataclasses.asdict(study.evaluation))),
+         **{f"row.{k}": json.loads(json.dumps(getattr(row, k))) for k in _RECIPE_ROW_FIELDS}}
+  then = {"config": spec["config"], "budget": spec["budget"], "set": spec["set"], "evaluation": spec["evaluation"],
+          **{f"row.{k}": spec["row"].get(k) for k in _RECIPE_ROW_FIELDS}}
+  return [f"{k}: {then[k]!r} -> {now[k]!r}" for k in now if then[k] != now[k]]
 
 
 def _by_row(records: Sequence[dict]) -> dict[str, list[dict]]:
@@ -100,12 +123,12 @@ def _seed_means(records: Sequence[dict], mode: str, ratio: float, key: str) -> n
 
 def driving_table(study: Study, records: Sequence[dict], mode: str) -> str:
   rows = _by_row(records)
-  lines = ["| row | paper | seeds | mask ratio | DS mean | DS std (seeds) | DS 95 % CI | RC | IS |",
-           "|---|---|---|---|---|---|---|---|---|"]
+  lines = ["| row | paper | seeds | mask ratio | DS mean | DS std (seeds) | DS 95 % CI | RC | IS | paper's DS (CARLA) |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
   for spec in study.rows:
     recs = rows.get(spec.name, [])
     if not recs:
-      lines.append(f"| {spec.name} | {spec.paper} | 0 | - | not run | | | | |")
+      lines.append(f"| {spec.name} | {spec.paper} | 0 | - | not run | | | | | |")
       continue
     for ratio in _ratios(study, recs):
       matrix = route_matrix(recs, mode, ratio)
@@ -113,8 +136,10 @@ def driving_table(study: Study, records: Sequence[dict], mode: str) -> str:
         continue
       ds, rc, is_ = (_seed_means(recs, mode, ratio, k) for k in ("ds", "rc", "penalty"))
       ci = stats.seeds_routes_mean_ci(matrix)
+      paper = spec.paper_score(ratio)
       lines.append(f"| {spec.name} | {spec.paper} | {len(ds)} | {ratio:g} | {ds.mean():.1f} | {_fmt_std(ds)} | "
-                   f"[{ci.low:.1f}, {ci.high:.1f}] | {rc.mean():.1f} | {is_.mean():.3f} |")
+                   f"[{ci.low:.1f}, {ci.high:.1f}] | {rc.mean():.1f} | {is_.mean():.3f} | "
+                   + ("-" if paper is None else f"{paper:.2f}") + " |")
   return "\n".join(lines)
 
 

@@ -27,6 +27,7 @@ row), the training seeds, the evaluation, and its rows:
     name = "maskfuser"
     variant = "maskfuser"                # a key of mfjax.configs.VARIANTS, or "expert"
     paper = "Table I: MaskFuser"
+    paper_ds = {"0.0" = 49.05}           # the paper's DS per mask ratio, shown beside ours
     pretrain = true                      # stage 1 before imitation
     imitation_set = []                   # overrides of the imitation stage only (also set, pretrain_set)
     seeds = [0]                          # optional: a subset of the study's seeds
@@ -68,10 +69,14 @@ class Row:
   pretrain_set: tuple[str, ...] = ()
   imitation_set: tuple[str, ...] = ()
   seeds: Optional[tuple[int, ...]] = None  # None: the study's seeds (a subset of them)
+  paper_ds: tuple[tuple[float, float], ...] = ()  # (mask ratio, the paper's DS on CARLA's LongSet6), for the report
 
   @property
   def trained(self) -> bool:
     return self.variant != EXPERT
+
+  def paper_score(self, ratio: float) -> Optional[float]:
+    return dict(self.paper_ds).get(float(ratio))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -171,6 +176,11 @@ def _fields(cls, values: dict, where: str) -> dict:
     raise StudyError(f"{where}: unknown field(s) {unknown}; fields are {sorted(names)}")
   out = {}
   for key, value in values.items():
+    if key == "paper_ds":
+      try:
+        value = tuple(sorted((float(k), float(v)) for k, v in value.items()))
+      except (AttributeError, ValueError):
+        raise StudyError(f"{where}: paper_ds must map mask ratios to scores, e.g. {{\"0.0\" = 49.05}}") from None
     out[key] = tuple(value) if isinstance(value, list) else value
   return out
 

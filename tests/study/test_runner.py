@@ -21,7 +21,7 @@ def _study(**changes):
           "reference": "maskfuser", "evaluation": {"suite": "smoke", "world": "tiny", "repeats": 2,
                                                    "mask_ratios": [0.0, 0.5], "damage": ["patch", "token"],
                                                    "open_loop_frames": 8},
-          "rows": [{"name": "expert", "variant": "expert"}, {"name": "maskfuser"},
+          "rows": [{"name": "expert", "variant": "expert"}, {"name": "maskfuser", "paper_ds": {"0.0": 12.5, "0.5": 12.5}},
                    {"name": "transfuser", "variant": "transfuser", "pretrain": False}]}
   data.update(changes)
   return parse_study(data)
@@ -175,6 +175,22 @@ def test_the_report_tables_agree_with_numpy_on_the_records(tmp_path):
   assert "| expert |  | 1 | 0 |" in text and "## Damage `token`" in text
   assert "| transfuser |" not in text.split("## Damage `token`")[1].split("### Paired")[0]  # no token row for it
   assert "waypoint_l1_m" in text
+  assert text.count("| 12.50 |") == 4  # the paper's DS beside ours: maskfuser at 2 ratios x 2 damage modes
   assert sorted(os.path.basename(p) for p in report["figures"]) == [
       "ds_vs_ratio_patch.png", "ds_vs_ratio_token.png", "training_imitation.png", "training_pretrain.png"]
   assert all(os.path.getsize(p) > 10_000 for p in report["figures"])
+
+
+def test_records_made_with_another_recipe_are_refused_by_the_report(tmp_path):
+  from mfjax.study import load_records
+
+  study = _study()
+  _run_all(study, tmp_path, Fakes())
+  assert len(load_records(study, str(tmp_path / "results"))) == 5
+  longer = _study(imitation_steps=7)
+  with pytest.raises(ValueError, match="budget: .*'imitation': 6.* -> .*'imitation': 7"):
+    load_records(longer, str(tmp_path / "results"))
+  other_eval = _study(evaluation={"suite": "smoke", "world": "tiny", "repeats": 3, "mask_ratios": [0.0, 0.5],
+                                  "damage": ["patch", "token"], "open_loop_frames": 8})
+  with pytest.raises(ValueError, match="another recipe.*evaluation"):
+    load_records(other_eval, str(tmp_path / "results"))
