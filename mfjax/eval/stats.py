@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 from collections import defaultdict
 from collections.abc import Sequence
+from typing import Optional
 
 import numpy as np
 
@@ -96,17 +97,20 @@ def _check_matrix(x: np.ndarray, name: str) -> np.ndarray:
   return x
 
 
-def _spread_seeds(x: np.ndarray) -> np.ndarray:
+def _spread_seeds(x: np.ndarray, bounds: Optional[tuple[float, float]] = None) -> np.ndarray:
   """x with each seed's offset from the seeds' mean scaled by sqrt(k / (k - 1)) for k > 1 seeds, so the
-  bootstrap variance of the seed mean is the unbiased s^2 / k instead of (k - 1) / k of it."""
+  bootstrap variance of the seed mean is the unbiased s^2 / k instead of (k - 1) / k of it; clipped to
+  `bounds` (a score's range), which the scaling could leave."""
   k = x.shape[0]
   if k == 1:
     return x
   centre = x.mean(axis=0, keepdims=True)
-  return centre + (x - centre) * np.sqrt(k / (k - 1))
+  x = centre + (x - centre) * np.sqrt(k / (k - 1))
+  return x if bounds is None else np.clip(x, *bounds)
 
 
-def seeds_routes_difference_ci(a, b, level: float = 0.95, resamples: int = 10_000, seed: int = 0) -> Interval:
+def seeds_routes_difference_ci(a, b, level: float = 0.95, resamples: int = 10_000, seed: int = 0,
+                               bounds: Optional[tuple[float, float]] = None) -> Interval:
   """mean(b) - mean(a) over training seeds and routes, a two-level percentile bootstrap paired over routes.
 
   a: [seeds_a, routes], b: [seeds_b, routes]: each training seed's per-route
@@ -116,7 +120,7 @@ def seeds_routes_difference_ci(a, b, level: float = 0.95, resamples: int = 10_00
   replacement, independently (training runs of two rows are not paired).
   The interval thus covers both the traffic/route noise and the training-seed
   noise. With k seeds a row's seed offsets are scaled by sqrt(k / (k - 1))
-  before resampling (a bootstrap of k values has (k - 1) / k of their
+  (then clipped to `bounds`, e.g. a driving score's [0, 100]) before resampling (a bootstrap of k values has (k - 1) / k of their
   variance; at k = 3 the plain percentile interval covered 85 % instead of
   95 % in `tests/eval/test_stats.py`'s simulation). With one seed per row it is `paired_difference_ci(a[0], b[0])`
   exactly (the route draw comes first, from the same generator), and covers
@@ -128,7 +132,8 @@ def seeds_routes_difference_ci(a, b, level: float = 0.95, resamples: int = 10_00
   if not 0.0 < level < 1.0:
     raise ValueError(f"level must be in (0, 1), got {level}")
   n = a.shape[1]
-  a, b = _spread_seeds(a), _spread_seeds(b)
+  mean = float(b.mean() - a.mean())
+  a, b = _spread_seeds(a, bounds), _spread_seeds(b, bounds)
   rng = np.random.default_rng(seed)
   routes = rng.integers(0, n, size=(resamples, n))
   seeds_a = rng.integers(0, a.shape[0], size=(resamples, a.shape[0]))
@@ -139,11 +144,12 @@ def seeds_routes_difference_ci(a, b, level: float = 0.95, resamples: int = 10_00
   diffs = (np.take_along_axis(route_means_b, seeds_b, axis=1).mean(axis=1)
            - np.take_along_axis(route_means_a, seeds_a, axis=1).mean(axis=1))
   low, high = np.quantile(diffs, [(1 - level) / 2, (1 + level) / 2])
-  return Interval(float(b.mean() - a.mean()), float(low), float(high), int(n), level)
+  return Interval(mean, float(low), float(high), int(n), level)
 
 
-def seeds_routes_mean_ci(x, level: float = 0.95, resamples: int = 10_000, seed: int = 0) -> Interval:
+def seeds_routes_mean_ci(x, level: float = 0.95, resamples: int = 10_000, seed: int = 0,
+                         bounds: Optional[tuple[float, float]] = None) -> Interval:
   """mean(x) over seeds and routes (x: [seeds, routes]) with the two-level bootstrap of
   `seeds_routes_difference_ci`; with one seed it is `mean_ci(x[0])` exactly."""
   x = _check_matrix(x, "x")
-  return seeds_routes_difference_ci(np.zeros_like(x[:1]), x, level, resamples, seed)
+  return seeds_routes_difference_ci(np.zeros_like(x[:1]), x, level, resamples, seed, bounds)

@@ -141,7 +141,10 @@ class _Timing:
     from mfjax.integrity import write_json_atomic
 
     self.path, self._write = os.path.join(directory, "timing.json"), write_json_atomic
-    self.data = json.load(open(self.path)) if os.path.isfile(self.path) else {}
+    self.data = {}
+    if os.path.isfile(self.path):
+      with open(self.path) as f:
+        self.data = json.load(f)
 
   def add(self, key: str, seconds: float) -> None:
     self.data[key] = self.data.get(key, 0.0) + seconds
@@ -278,6 +281,7 @@ def run_cell(study: Study, cell: Cell, runs_root: str = RUNS_ROOT, results_root:
     return record
   directory = cell_dir(study, cell, runs_root)
   os.makedirs(directory, exist_ok=True)
+  origin = provenance()  # the code as this cell starts (a checkout may move on while it runs)
   with RunLock(directory):
     timing = _Timing(directory)
     runs = train_cell(study, cell, directory, timing, log, hooks, progress) if cell.row.trained else {}
@@ -292,7 +296,7 @@ def run_cell(study: Study, cell: Cell, runs_root: str = RUNS_ROOT, results_root:
         "configs": configs,
         "training": {stage: _curve(run) for stage, run in runs.items()},
         "closed_loop": closed, "open_loop": open_,
-        "wall_s": timing.data, "provenance": provenance(),
+        "wall_s": timing.data, "provenance": dict(origin, finished=time.strftime("%Y-%m-%dT%H:%M:%S%z")),
     }
     write_new_json(path, record)
   log(f"{cell.name}: wrote {path}")

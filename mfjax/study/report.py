@@ -34,8 +34,10 @@ from mfjax.eval import stats
 from mfjax.study.cell import read_record
 from mfjax.study.spec import Study
 
-CURVE_TERMS = 6  # loss terms drawn per stage (total first)
-_NOT_LOSSES = {"step", "samples_per_s", "frames_per_s", "finite", "lr", "grad_norm", "update_norm"}
+DS_RANGE = (0.0, 100.0)  # a driving score's range: the seed-spread correction is clipped to it
+CURVE_TERMS = 6  # loss terms drawn per stage, in this order of preference
+_PREFERRED_TERMS = ("total", "waypoints", "reconstruction_image", "reconstruction_lidar", "bev", "semantics", "depth",
+                    "detection_heatmap")
 
 
 def load_records(study: Study, results_root: str = "results") -> list[dict]:
@@ -135,7 +137,7 @@ def driving_table(study: Study, records: Sequence[dict], mode: str) -> str:
       if matrix is None:
         continue
       ds, rc, is_ = (_seed_means(recs, mode, ratio, k) for k in ("ds", "rc", "penalty"))
-      ci = stats.seeds_routes_mean_ci(matrix)
+      ci = stats.seeds_routes_mean_ci(matrix, bounds=DS_RANGE)
       paper = spec.paper_score(ratio)
       lines.append(f"| {spec.name} | {spec.paper} | {len(ds)} | {ratio:g} | {ds.mean():.1f} | {_fmt_std(ds)} | "
                    f"[{ci.low:.1f}, {ci.high:.1f}] | {rc.mean():.1f} | {is_.mean():.3f} | "
@@ -157,7 +159,7 @@ def difference_table(study: Study, records: Sequence[dict], mode: str) -> str:
       a, b = route_matrix(rows[ref], mode, ratio), route_matrix(rows[spec.name], mode, ratio)
       if a is None or b is None:
         continue
-      ci = stats.seeds_routes_difference_ci(a, b)
+      ci = stats.seeds_routes_difference_ci(a, b, bounds=DS_RANGE)
       lines.append(f"| {spec.name} | {ratio:g} | {len(b)} / {len(a)} | {ci.mean:+.1f} | [{ci.low:+.1f}, {ci.high:+.1f}] | "
                    f"{ci.n} |")
   return "\n".join(lines)
@@ -210,7 +212,7 @@ def plot_ds_vs_ratio(study: Study, records: Sequence[dict], mode: str, path: str
       m = route_matrix(recs, mode, ratio)
       if m is None:
         continue
-      ci = stats.seeds_routes_mean_ci(m)
+      ci = stats.seeds_routes_mean_ci(m, bounds=DS_RANGE)
       xs.append(ratio), ys.append(ci.mean), lo.append(ci.mean - ci.low), hi.append(ci.high - ci.mean)
     n = len(recs)
     ax.errorbar(np.asarray(xs) + 0.006 * (k - len(study.rows) / 2), ys, yerr=[lo, hi], marker="o", capsize=3,
@@ -228,12 +230,9 @@ def plot_ds_vs_ratio(study: Study, records: Sequence[dict], mode: str, path: str
 
 
 def _terms(curves: Sequence[Sequence[dict]]) -> list[str]:
-  names = []
-  for curve in curves:
-    for row in curve:
-      names += [k for k, v in row.items() if k not in _NOT_LOSSES and isinstance(v, (int, float)) and k not in names]
-  names.sort(key=lambda k: (k != "total", k))
-  return names[:CURVE_TERMS]
+  """The loss terms logged in `curves` with a positive value somewhere, at most CURVE_TERMS, total first."""
+  logged = {k for curve in curves for row in curve for k, v in row.items() if isinstance(v, (int, float)) and v > 0}
+  return [k for k in _PREFERRED_TERMS if k in logged][:CURVE_TERMS]
 
 
 def plot_training(study: Study, records: Sequence[dict], stage: str, path: str) -> Optional[str]:
@@ -256,6 +255,9 @@ def plot_training(study: Study, records: Sequence[dict], stage: str, path: str) 
     for k, (name, runs) in enumerate(curves.items()):
       colour = colours[k % len(colours)]
       series = [(np.array([r["step"] for r in c if term in r]), np.array([r[term] for r in c if term in r])) for c in runs]
+      if len(series) == 1:  # one seed: its curve is the mean
+        ax.plot(*series[0], color=colour, linewidth=1.8, label=name)
+        continue
       for steps, values in series:
         ax.plot(steps, values, color=colour, linewidth=0.6, alpha=0.5)
       if len(series) > 1 and len({len(s) for s, _ in series}) == 1 and len(series[0][0]):
@@ -263,7 +265,8 @@ def plot_training(study: Study, records: Sequence[dict], stage: str, path: str) 
       else:
         ax.plot([], [], color=colour, label=name)
     ax.set_title(term, fontsize=9)
-    ax.set_yscale("log")
+    if all(r[term] > 0 for c in (c for v in curves.values() for c in v) for r in c if term in r):
+      ax.set_yscale("log")
     ax.set_xlabel("step")
     ax.grid(alpha=0.3)
   for t in range(len(terms), axes.size):
