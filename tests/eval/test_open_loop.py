@@ -215,3 +215,17 @@ def test_bad_damage_is_refused_by_name(frames, params):
   with pytest.raises(ValueError, match="mask ratios"):
     ol.open_loop_metrics(get_config("tiny"), params, frames, [1.0])
 
+
+def test_entry_point_writes_new_json_only(patch_result, tmp_path):
+  from experiments import open_loop as cli
+
+  result, _ = patch_result
+  print(cli.table({"patch": result}))
+  assert len(cli.table({"patch": result}).splitlines()) == 3  # header + 2 ratios
+  path = str(tmp_path / "out.json")
+  cli.write_new_json(path, {"a": 1})
+  with pytest.raises(FileExistsError, match="never overwritten"):
+    cli.write_new_json(path, {"a": 2})
+  with pytest.raises(FileExistsError, match="never overwritten"):
+    cli.main(["--out", path])  # refused before any work
+  assert json.loads(open(path).read()) == {"a": 1} and sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]

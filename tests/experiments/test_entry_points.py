@@ -49,6 +49,7 @@ HELP_MODULES = [
     "experiments.flop_estimate",
     "experiments.evaluate_expert",
     "experiments.closed_loop",
+    "experiments.open_loop",
     "experiments.bench_closed_loop",
     "experiments.variants",
 ]
