@@ -24,6 +24,8 @@ import argparse
 import os
 import time
 
+from mfjax.integrity import write_new_json
+
 from .closed_loop import _damage_modes, _mask_ratios, _positive  # the same argument checks as the closed loop
 
 
@@ -42,25 +44,6 @@ def table(results: dict) -> str:
                    f"{fmt(bev.get('road'), 6)} {fmt(bev.get('lane marking'), 7)} {fmt(row['semantics_miou'], 8)} "
                    f"{fmt(row['depth_l1_m'], 10, 2)}")
   return "\n".join(lines)
-
-
-def write_new_json(path: str, data) -> None:
-  """Writes JSON atomically (a temporary name, then a hard link) and never over an existing file."""
-  import json
-
-  directory = os.path.dirname(path) or "."
-  os.makedirs(directory, exist_ok=True)
-  tmp = os.path.join(directory, f".{os.path.basename(path)}.{os.getpid()}.partial")
-  with open(tmp, "w") as f:
-    json.dump(data, f, indent=2)
-    f.flush()
-    os.fsync(f.fileno())
-  try:
-    os.link(tmp, path)  # fails if PATH exists
-  except FileExistsError:
-    raise FileExistsError(f"{path} exists; the open-loop results are never overwritten (choose another --out)") from None
-  finally:
-    os.unlink(tmp)
 
 
 def main(argv=None) -> dict:
@@ -113,7 +96,10 @@ def main(argv=None) -> dict:
       print(f"  {damage}: {results[damage]['timing']['eval_s']:.0f} s", flush=True)
   record = {"model": label, "config": config.name, "suite": suite.tag, "world": args.world, "frames": frames.num_frames,
             "frame_set_s": frames_s, "cache": args.cache, "results": results}
-  write_new_json(out, record)
+  try:
+    write_new_json(out, record, indent=2)
+  except FileExistsError:
+    raise FileExistsError(f"{out} exists; the open-loop results are never overwritten (choose another --out)") from None
   print(table(results))
   print(f"frame set {frames_s:.0f} s; wrote {out}")
   return record

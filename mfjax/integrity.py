@@ -55,6 +55,24 @@ def write_json_atomic(path: str, data) -> None:
   os.replace(tmp, path)
 
 
+def write_new_json(path: str, data, indent: int = 1) -> None:
+  """Writes JSON to `path` only if no file is there: a complete temporary file, then a hard link (which fails if
+  PATH exists), so a reader sees no file or the whole one, and nothing is ever overwritten (FileExistsError)."""
+  directory = os.path.dirname(path) or "."
+  os.makedirs(directory, exist_ok=True)
+  tmp = os.path.join(directory, f".{os.path.basename(path)}.{os.getpid()}.partial")
+  with open(tmp, "w") as f:
+    json.dump(data, f, indent=indent)
+    f.flush()
+    os.fsync(f.fileno())
+  try:
+    os.link(tmp, path)
+  except FileExistsError:
+    raise FileExistsError(f"{path} exists; results are never overwritten") from None
+  finally:
+    os.unlink(tmp)
+
+
 def write_checksums(directory: str, files: Optional[Sequence[str]] = None) -> dict[str, str]:
   """Writes DIRECTORY/sha256.json for `files` (relative paths; default every file) and returns it."""
   files = list_files(directory) if files is None else sorted(files)

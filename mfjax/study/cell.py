@@ -29,8 +29,9 @@ import subprocess
 import time
 from collections.abc import Callable
 from importlib import metadata
-from typing import Any, Optional
+from typing import Optional
 
+from mfjax.integrity import write_new_json
 from mfjax.study.spec import Cell, Study
 
 CELL_SCHEMA = 1
@@ -53,7 +54,8 @@ class Hooks:
   load_model(run_dir) -> (config, params, label) as `mfjax.checkpoints.load_model`;
   run_closed_loop(agents, suite, world, mask_ratios, repeats, out_dir, gif_routes, verbose=) as
   `mfjax.eval.report.run_closed_loop` (writes out_dir/results.json);
-  open_loop(run_dir, suite, world, frames, mask_ratios, damage, cache_dir) -> {mode: {ratio: metrics}}.
+  open_loop(run_dir, suite, world, frames, mask_ratios, damage, cache_dir) -> {mode: {ratio: metrics}} as
+  `open_loop_run`.
   """
 
   train_stage: Optional[Callable] = None
@@ -83,22 +85,6 @@ def read_record(path: str) -> dict:
   if record["schema"] != CELL_SCHEMA:
     raise CellRecordError(f"{path} has schema {record['schema']}, this mfjax reads {CELL_SCHEMA}")
   return record
-
-
-def write_new_json(path: str, data: Any) -> None:
-  """Writes JSON to `path` only if no file is there (a link from a complete temporary file: all or nothing)."""
-  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-  tmp = f"{path}.{os.getpid()}.partial"
-  with open(tmp, "w") as f:
-    json.dump(data, f, indent=1)
-    f.flush()
-    os.fsync(f.fileno())
-  try:
-    os.link(tmp, path)
-  except FileExistsError:
-    raise FileExistsError(f"{path} exists; results are never overwritten") from None
-  finally:
-    os.unlink(tmp)
 
 
 def provenance() -> dict:
@@ -248,14 +234,7 @@ def open_loop_cell(study: Study, cell: Cell, runs: dict[str, str], directory: st
   ev = study.evaluation
   if not cell.row.trained or ev.open_loop_frames == 0:
     return None
-  evaluate_run = hooks.open_loop
-  if evaluate_run is None:
-    try:
-      from mfjax.eval.open_loop import evaluate_run
-    except ImportError:
-      raise RuntimeError(f"{cell.name}: the study asks for an open-loop proxy (evaluation.open_loop_frames="
-                         f"{ev.open_loop_frames}) but this mfjax has no mfjax.eval.open_loop; the cell's training "
-                         f"and closed loop are kept, rerun it with an mfjax that has one") from None
+  evaluate_run = hooks.open_loop or open_loop_run
   path = os.path.join(directory, "open_loop.json")
   if not os.path.isfile(path):
     log(f"{cell.name}: open-loop proxy, {ev.open_loop_frames} frames")
@@ -266,6 +245,28 @@ def open_loop_cell(study: Study, cell: Cell, runs: dict[str, str], directory: st
     timing.add("open_loop", time.perf_counter() - start)
   with open(path) as f:
     return json.load(f)
+
+
+def open_loop_run(run_dir: str, suite: str, world: str, num_frames: int, mask_ratios: list[float], damage: list[str],
+                  cache_dir: str, load_model: Optional[Callable] = None) -> dict:
+  """The open-loop proxy of a trained run: {damage mode: {str(ratio): metrics}} (`mfjax.eval.open_loop`).
+
+  The frame set (seed 0) is cached under cache_dir, named by a hash of its spec, so every cell of a study whose
+  sensors match renders it once and all are scored on the same frames.
+  """
+  import hashlib
+
+  from mfjax.eval import get_suite
+  from mfjax.eval.open_loop import build_frame_set, frame_set_spec, open_loop_metrics
+
+  if load_model is None:
+    from mfjax.checkpoints import load_model
+  config, params, _ = load_model(run_dir)
+  spec = frame_set_spec(get_suite(suite), world, config, num_frames)
+  digest = hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:12]
+  frames = build_frame_set(get_suite(suite), world, config, num_frames,
+                           cache=os.path.join(cache_dir, f"{suite}_{world}_{num_frames}_{digest}.npz"))
+  return {mode: open_loop_metrics(config, params, frames, mask_ratios, damage=mode)["ratios"] for mode in damage}
 
 
 def run_cell(study: Study, cell: Cell, runs_root: str = RUNS_ROOT, results_root: str = RESULTS_ROOT,

@@ -34,6 +34,7 @@ from mfjax.eval import stats
 from mfjax.study.cell import read_record
 from mfjax.study.spec import Study
 
+OPEN_LOOP_METRICS = ("waypoint_l1_m", "bev_miou", "semantics_miou", "depth_l1_m")  # mfjax.eval.open_loop's
 DS_RANGE = (0.0, 100.0)  # a driving score's range: the seed-spread correction is clipped to it
 CURVE_TERMS = 6  # loss terms drawn per stage, in this order of preference
 _PREFERRED_TERMS = ("total", "waypoints", "reconstruction_image", "reconstruction_lidar", "bev", "semantics", "depth",
@@ -180,11 +181,11 @@ def open_loop_table(study: Study, records: Sequence[dict], mode: str) -> Optiona
       if not entries:
         continue
       if metrics is None:
-        metrics = [k for k, v in entries[0].items() if isinstance(v, (int, float))]
+        metrics = [k for k in OPEN_LOOP_METRICS if k in entries[0]]
         lines += ["| row | seeds | mask ratio | " + " | ".join(metrics) + " |", "|---|---|---|" + "---|" * len(metrics)]
       cells = []
       for m in metrics:
-        x = np.asarray([e[m] for e in entries], np.float64)
+        x = np.asarray([np.nan if e[m] is None else e[m] for e in entries], np.float64)
         cells.append(f"{x.mean():.3f}" + (f" +- {x.std(ddof=1):.3f}" if len(x) > 1 else ""))
       lines.append(f"| {spec.name} | {len(entries)} | {ratio:g} | " + " | ".join(cells) + " |")
   return "\n".join(lines)

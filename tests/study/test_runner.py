@@ -10,7 +10,7 @@ import pytest
 from mfjax.configs import get_config
 from mfjax.eval import stats
 from mfjax.study import CellRecordError, Hooks, build_report, parse_study, read_record, record_path, run_cell
-from mfjax.study.cell import write_new_json
+from mfjax.integrity import write_new_json
 from mfjax.train.run_lock import RunLockedError
 
 ROUTES = 4
