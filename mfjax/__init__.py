@@ -1,7 +1,7 @@
 """mfjax: MaskFuser in JAX/Flax, with a pure-JAX driving world and sensors.
 
 Subpackages:
-  configs   frozen config dataclasses and the paper / cpu / tiny presets
+  configs   the one config tree (network, training, world, controller) and the paper / cpu / tiny presets
   geometry  camera rig and BEV grid geometry (frames, azimuths, ranges)
   layers    reusable Flax layers: attention, masking, polar gathers, MBT, ViT
   models    the MaskFuser network, its CNN trunks and heads
@@ -12,6 +12,9 @@ Subpackages:
   control   TransFuser's PID controller
   eval      leaderboard driving-score formulas
   viz       pictures of the model's geometry and masking
+
+Modules: exceptions (every error a user can cause; standard library only), errors
+(one-line reporting of them for commands), checkpoints, integrity.
 """
 
 __version__ = "0.1.0"

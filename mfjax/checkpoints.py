@@ -52,17 +52,14 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from mfjax.configs import Config, config_differences, config_from_dict
+from mfjax.configs import Config, config_differences, config_from_dict, upgrade_config_dict
+from mfjax.exceptions import CheckpointMismatchError
 from mfjax.integrity import CHECKSUMS, read_checksums, verify_checksums
 
 RUN_ITEM = "run"  # the step item holding {'format', 'config', 'stage'}
 MODEL_FILES = ("config.json", "params.msgpack", "meta.json")  # an exported model, besides sha256.json
 # The cpu-preset model trained by the command in BUILD_NOTES.md, shipped for the closed-loop default run.
 EMBEDDED_MODEL = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "cpu_imitation")
-
-
-class CheckpointMismatchError(ValueError):
-  """A checkpoint belongs to another config or stage than the one asked for; the message names the fields."""
 
 
 @functools.lru_cache(maxsize=8)
@@ -217,7 +214,8 @@ def run_info(run_dir: str, step: Optional[int] = None) -> tuple[Config, Optional
   if os.path.exists(config_path):
     with open(config_path) as f:
       on_disk = json.load(f)
-    changed = config_differences(run["config"], on_disk)
+    # Compared in the current layout: a resumed run's new steps may follow a config.json of the earlier one.
+    changed = config_differences(upgrade_config_dict(run["config"]), upgrade_config_dict(on_disk))
     if changed:
       raise CheckpointMismatchError(
           f"{config_path} describes another run than checkpoint step {chosen}: {'; '.join(changed)} "

@@ -14,9 +14,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable
 
-from mfjax.checkpoints import CheckpointMismatchError
-from mfjax.configs import ConfigError
-from mfjax.integrity import IntegrityError
+from mfjax.exceptions import CheckpointMismatchError, ConfigError, IntegrityError
 
 # The errors any command reports in one line; commands add their own (`one_line_errors(expected=...)`).
 USER_ERRORS: tuple[type[BaseException], ...] = (ConfigError, CheckpointMismatchError, IntegrityError, FileNotFoundError,

@@ -17,12 +17,10 @@ import os
 from collections.abc import Sequence
 from typing import Optional
 
+from mfjax.exceptions import IntegrityError
+
 CHECKSUMS = "sha256.json"
 _CHUNK = 1 << 20  # bytes read at a time
-
-
-class IntegrityError(ValueError):
-  """A saved file is missing, or its bytes differ from the checksum written with it; the message names it."""
 
 
 def sha256_file(path: str) -> str:

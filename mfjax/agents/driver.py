@@ -1,6 +1,6 @@
 """A network that drives its predicted waypoints through TransFuser's PID controller.
 
-    driver = ModelDriver(config)                                   # the network of config, ControllerConfig()
+    driver = ModelDriver(config)                                   # the network of config, config.controller
     controller = driver.init(num)                                  # ControllerState, leaves [B, ...]
     action, controller, predictions = driver.act(params, inputs, speed, controller)
 
@@ -25,17 +25,21 @@ import jax
 import jax.numpy as jnp
 
 from mfjax.configs import Config
-from mfjax.control import ControllerConfig, ControllerState, decision_step, init_controller
+from mfjax.configs.controller import ControllerConfig
+from mfjax.control import ControllerState, decision_step, init_controller
 from mfjax.models import build_model
 from mfjax.types import SensorInput
 
 
 @dataclasses.dataclass(frozen=True)
 class ModelDriver:
-  """The network of `config` and TransFuser's PID (hashable: a jit static)."""
+  """The network of `config` and TransFuser's PID with `config.controller`'s constants (hashable: a jit static)."""
 
   config: Config
-  controller: ControllerConfig = ControllerConfig()
+
+  @property
+  def controller(self) -> ControllerConfig:
+    return self.config.controller
 
   def init(self, num: int) -> ControllerState:
     """Fresh controllers of `num` envs (leaves [num, ...])."""

@@ -1,9 +1,13 @@
-"""Configuration dataclasses for mfjax.
+"""Configuration dataclasses for mfjax: one tree, `Config`, for the network, its training and its world.
 
 Every config is a frozen dataclass: hashable, so a whole `Config` can be a
 static argument of `jax.jit`, and comparable, so tests can check presets.
 Sizes are data: the presets in `presets.py` are instances of these classes,
-never code paths.
+never code paths. The world the run drives in (`world`, a `WorldConfig`,
+`world.py`) and the PID that turns the model's waypoints into controls
+(`controller`, a `ControllerConfig`, `controller.py`) are sections of the
+tree like the others, so `apply_overrides` reaches them with the same
+dotted names (`world.traffic.num_vehicles=32`, `controller.turn_kp=1.0`).
 
 Frames and units used throughout mfjax:
   * vehicle frame: x forward, y left, z up, metres, origin at the rear axle
@@ -15,17 +19,17 @@ Frames and units used throughout mfjax:
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
 from typing import Literal, Optional
 
+from mfjax.configs.controller import ControllerConfig
+from mfjax.configs.world import WORLD_PRESETS, WorldConfig
+from mfjax.exceptions import ConfigError
 
 TRUNK_STRIDE = 8  # px (camera) or cells (LiDAR BEV) per trunk feature cell: MaskFuser's stem and two stride-2 stages
-
-
-class ConfigError(ValueError):
-  """A config field has a value that cannot work; the message names it."""
 
 
 def _check(condition: bool, message: str) -> None:
@@ -348,14 +352,14 @@ PRETRAIN_BEHAVIOURS = ("expert", "noisy_expert", "dagger")
 class RolloutConfig:
   """Training data generated in the loop (mfjax.train.rollout): N envs, K frames, a replay ring, M updates.
 
-  One iteration records K frames from each of the N envs (the behaviour policy
+  The envs are the training towns of the run's `Config.world`. One iteration
+  records K frames from each of the N envs (the behaviour policy
   acts on each frame and holds its action for `action_repeat` 20 Hz sim
   steps, so frames are 10 Hz as TransFuser's agent), writes them to the
   replay ring and then takes M gradient steps on minibatches drawn from it.
   `num_envs` and `replay_capacity` are global and split over the data axis.
   """
 
-  world: str = "paper"  # mfjax.sim world preset ('paper', 'cpu', 'tiny'); training towns only
   num_envs: int = 32
   frames_per_iteration: int = 2  # K, per env
   action_repeat: int = 2  # sim steps per recorded frame
@@ -406,7 +410,13 @@ class RolloutConfig:
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-  """Everything that defines a model and its losses."""
+  """Everything that defines a run: the network and its sensors, its losses and training, its world and controller.
+
+  `world` is the driving world the run's rollouts use (training towns) and
+  the default world of a closed-loop evaluation; `controller` is the PID
+  that drives the model's waypoints wherever the model drives (DAgger
+  rollouts, `mfjax.eval.model_agent`, `mfjax.agents.ModelDriver`).
+  """
 
   name: str = "paper"
   camera: CameraConfig = CameraConfig()
@@ -416,6 +426,8 @@ class Config:
   optimizer: OptimizerConfig = OptimizerConfig()
   train: TrainConfig = TrainConfig()
   rollout: RolloutConfig = RolloutConfig()
+  world: WorldConfig = WORLD_PRESETS["paper"]
+  controller: ControllerConfig = ControllerConfig()
 
   def validate(self) -> "Config":
     """Checks every field and the shapes they imply; returns self."""
@@ -426,6 +438,8 @@ class Config:
     self.optimizer.validate()
     self.train.validate()
     self.rollout.validate()
+    self.world.validate()
+    self.controller.validate()
     m, cam, lid = self.model, self.camera, self.lidar
     _check(self.train.augment_damage != "token" or (m.architecture == "maskfuser" and m.late_fusion != "cnn"),
            f"train.augment_damage='token' masks joint tokens, which model.architecture={m.architecture!r} with "
@@ -499,14 +513,41 @@ def config_differences(saved: dict, current: dict, sections: Optional[tuple[str,
   return found
 
 
+def upgrade_config_dict(data: dict) -> dict:
+  """`data` in the current layout: a config dict without `world` and `controller` sections gets them.
+
+  Such a dict (every run and exported model saved before those sections
+  existed, the shipped models among them) names its world preset in
+  `rollout.world`: that key becomes `world` = the preset's fields, and
+  `controller` = `ControllerConfig()`'s, the constants every run used then.
+  A dict with a `world` section is returned unchanged (a copy either way).
+  Both `config_from_dict` and the resume comparison
+  (`mfjax.train.checkpoint`) read dicts through it.
+
+  Raises ConfigError when `rollout.world` names no world preset.
+  """
+  data = copy.deepcopy(data)
+  if not isinstance(data, dict) or "world" in data:
+    return data
+  rollout = data.get("rollout")
+  name = rollout.pop("world", "paper") if isinstance(rollout, dict) else "paper"  # 'paper': the old field's default
+  if name not in WORLD_PRESETS:
+    raise ConfigError(f"rollout.world={name!r} is not a world preset; choose one of {sorted(WORLD_PRESETS)}")
+  data["world"] = json.loads(json.dumps(dataclasses.asdict(WORLD_PRESETS[name])))
+  data.setdefault("controller", json.loads(json.dumps(dataclasses.asdict(ControllerConfig()))))
+  return data
+
+
 def config_from_dict(data: dict) -> Config:
   """The inverse of `dataclasses.asdict` for `Config` (JSON lists become tuples); validated.
 
+  A dict of the earlier layout is upgraded first (`upgrade_config_dict`).
   Raises ConfigError naming any unknown section or field (e.g. a run saved by
   a newer mfjax).
   """
   if not isinstance(data, dict):
     raise ConfigError(f"a config must be a dict, got {type(data).__name__}")
+  data = upgrade_config_dict(data)
 
   def build(cls, values: dict, where: str):
     fields = {f.name: f for f in dataclasses.fields(cls)}

@@ -1,9 +1,13 @@
 """Dotted command-line overrides for frozen config dataclasses.
 
 `apply_overrides(config, ["model.vit_layers=2", "loss.bev=0.5"])` returns a
-new config. Values are Python literals (`2`, `0.5`, `'mbt'`, `(25, 13)`,
-`True`); a bare word is taken as a string. The new value must have the type of
-the old one (ints are accepted for floats, lists for tuples).
+new config. Every section of the tree is reached the same way, the world and
+the controller included (`world.traffic.num_vehicles=32`,
+`world.expert.cruise_speed=6.0`, `controller.turn_kp=1.0`). Values are
+Python literals (`2`, `0.5`, `'mbt'`, `(25, 13)`, `True`); a bare word is
+taken as a string. The new value must have the type of the old one (ints are
+accepted for floats, lists for tuples). A whole section is not a value: a
+world preset is picked with `get_config(..., world=NAME)` (`--world NAME`).
 """
 
 from __future__ import annotations
@@ -11,9 +15,9 @@ from __future__ import annotations
 import ast
 import dataclasses
 from collections.abc import Sequence
-from typing import Any, TypeVar
+from typing import Any, Optional, TypeVar
 
-from mfjax.configs.base import ConfigError
+from mfjax.exceptions import ConfigError
 
 T = TypeVar("T")
 
@@ -47,19 +51,36 @@ def _replace(node: Any, keys: list[str], value: Any, path: str) -> Any:
   names = {field.name for field in dataclasses.fields(node)}
   head = keys[0]
   if head not in names:
-    raise ConfigError(f"override {path}: {type(node).__name__} has no field {head!r}; fields are {sorted(names)}")
+    raise ConfigError(f"override {path}: {type(node).__name__} has no field {head!r}; fields are {sorted(names)}"
+                      + _nested_hint(node, head, path, keys))
   old = getattr(node, head)
   if len(keys) == 1:
     if dataclasses.is_dataclass(old):
-      raise ConfigError(f"override {path}: {head!r} is a section; set one of its fields")
+      pick = "; pick a world preset with --world NAME (get_config(..., world=NAME))" if head == "world" else ""
+      raise ConfigError(f"override {path}: {head!r} is a section; set one of its fields{pick}")
     new = _coerce(path, old, value)
   else:
     new = _replace(old, keys[1:], value, path)
   return dataclasses.replace(node, **{head: new})
 
 
-def apply_overrides(config: T, overrides: Sequence[str]) -> T:
-  """Returns `config` with each `section.field=value` in `overrides` applied."""
+def _nested_hint(node: Any, name: str, path: str, keys: list[str]) -> str:
+  """' (did you mean world.traffic.num_vehicles?)' when `name` is a field of one of `node`'s sections."""
+  prefix = path[:len(path) - len(".".join(keys))]
+  found = [f"{prefix}{field.name}.{name}" for field in dataclasses.fields(node)
+           if dataclasses.is_dataclass(getattr(node, field.name))
+           and name in {f.name for f in dataclasses.fields(getattr(node, field.name))}]
+  return f" (did you mean {' or '.join(found)}?)" if found else ""
+
+
+def apply_overrides(config: T, overrides: Sequence[str], sections: Optional[Sequence[str]] = None) -> T:
+  """Returns `config` with each `section.field=value` in `overrides` applied.
+
+  `sections`, when given, are the only top-level sections an override may
+  change (a loaded model's network is fixed by its params, but its world and
+  controller are not: `sections=('world', 'controller')`); any other raises
+  ConfigError naming the override.
+  """
   for item in overrides:
     if "=" not in item:
       raise ConfigError(f"override {item!r} must look like section.field=value")
@@ -67,5 +88,8 @@ def apply_overrides(config: T, overrides: Sequence[str]) -> T:
     path = path.strip()
     if path.startswith("--"):
       path = path[2:]
+    if sections is not None and path.split(".")[0] not in sections:
+      raise ConfigError(f"override {path}: only the {', '.join(sections)} section(s) can be set here "
+                        f"(the rest of the config comes from the model)")
     config = _replace(config, path.split("."), _parse_value(text.strip()), path)
   return config

@@ -1,18 +1,22 @@
 """Named presets: `paper` (the paper's shapes), `cpu` (a 2-core CPU), `cpu_2026a` (the earlier cpu) and `tiny` (tests).
 
-Presets are data. `get_config(name)` returns a validated `Config`; `variant`
-applies one of the paper's ablation settings (`VARIANTS`) on top, and
-`overrides` are dotted `field=value` strings (see `overrides.py`).
+Presets are data. `get_config(name)` returns a validated `Config`; `world`
+swaps in another world preset (`mfjax.configs.world.WORLD_PRESETS`),
+`variant` applies one of the paper's ablation settings (`VARIANTS`) on top,
+and `overrides` are dotted `field=value` strings (see `overrides.py`). Each
+preset's world is the world preset of the same size: `paper` drives in the
+`paper` world, `cpu` and `cpu_2026a` in `cpu`, `tiny` in `tiny`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
+from typing import Optional
 
 from mfjax.configs.base import (
     CameraConfig,
     Config,
-    ConfigError,
     LidarConfig,
     LossConfig,
     ModelConfig,
@@ -21,10 +25,12 @@ from mfjax.configs.base import (
     TrainConfig,
 )
 from mfjax.configs.overrides import apply_overrides
+from mfjax.configs.world import WORLD_PRESETS, get_world_config
+from mfjax.exceptions import ConfigError
 
 # The paper: 3x160x704 image, 256x256 BEV, RegNetY-3.2GF stages 1-2, MBT with
 # (25, 176) and (13, 176) polar queries, 5x22 + 8x8 = 174 tokens of 512.
-PAPER = Config(name="paper")
+PAPER = Config(name="paper", world=WORLD_PRESETS["paper"])
 
 # The model to train on a 2-core CPU: the same sensors as cpu_2026a (64x256 image,
 # 128x128 BEV at 4 px/m) and every part of MaskFuser, sized down where cpu_2026a
@@ -72,7 +78,8 @@ CPU = Config(
         bev_label_size=32,
     ),
     train=TrainConfig(batch_size=64, steps=2000, log_every=20, checkpoint_every=250),
-    rollout=RolloutConfig(world="cpu", num_envs=16, frames_per_iteration=2, replay_capacity=2048, warmup_frames=512),
+    rollout=RolloutConfig(num_envs=16, frames_per_iteration=2, replay_capacity=2048, warmup_frames=512),
+    world=WORLD_PRESETS["cpu"],
 )
 
 # The cpu preset until the fast one below (the earlier embedded model, now
@@ -116,7 +123,8 @@ CPU_2026A = Config(
         bev_label_size=32,
     ),
     train=TrainConfig(batch_size=16, steps=600, log_every=10, checkpoint_every=100),
-    rollout=RolloutConfig(world="cpu", num_envs=16, frames_per_iteration=2, replay_capacity=2048, warmup_frames=512),
+    rollout=RolloutConfig(num_envs=16, frames_per_iteration=2, replay_capacity=2048, warmup_frames=512),
+    world=WORLD_PRESETS["cpu"],
 )
 
 # For tests: 32x128 image, 64x64 BEV at 2 px/m, 4 + 4 = 8 tokens of 32.
@@ -165,7 +173,8 @@ TINY = Config(
     train=TrainConfig(batch_size=4, steps=4, log_every=1, checkpoint_every=2, keep_checkpoints=2),
     # The in-loop learning test's world: 4 envs, a ring of 64 (its runs differ from the preset only
     # in fields no program reads, so they reuse the programs of the tests that run the preset).
-    rollout=RolloutConfig(world="tiny", num_envs=4, frames_per_iteration=1, replay_capacity=64, warmup_frames=56),
+    rollout=RolloutConfig(num_envs=4, frames_per_iteration=1, replay_capacity=64, warmup_frames=56),
+    world=WORLD_PRESETS["tiny"],
 )
 
 PRESETS: dict[str, Config] = {"paper": PAPER, "cpu": CPU, "cpu_2026a": CPU_2026A, "tiny": TINY}
@@ -219,20 +228,49 @@ VARIANT_ROWS: dict[str, tuple[str, str]] = {
 }
 
 
-def get_config(name: str = "paper", variant: str = "maskfuser", overrides: Sequence[str] = ()) -> Config:
-  """Returns the validated preset `name` with an ablation `variant` and `overrides`.
+def get_config(name: str = "paper", variant: str = "maskfuser", overrides: Sequence[str] = (),
+               world: Optional[str] = None) -> Config:
+  """Returns the validated preset `name` in world preset `world`, with an ablation `variant` and `overrides`.
 
   Args:
     name: one of `PRESETS` ('paper', 'cpu', 'cpu_2026a', 'tiny').
     variant: one of `VARIANTS` ('maskfuser', 'transfuser', 'image_only', ...).
-    overrides: dotted assignments such as `"model.vit_layers=2"`.
+    overrides: dotted assignments such as `"model.vit_layers=2"` or
+      `"world.traffic.num_vehicles=8"`, applied after `world`.
+    world: one of `WORLD_PRESETS` ('paper', 'cpu', 'tiny') replacing the
+      preset's own world section (None: keep it).
 
   Raises:
-    ConfigError: unknown name or variant, or a bad override or field value.
+    ConfigError: unknown name, variant or world, or a bad override or field value.
   """
   if name not in PRESETS:
     raise ConfigError(f"unknown config {name!r}; choose one of {sorted(PRESETS)}")
   if variant not in VARIANTS:
     raise ConfigError(f"unknown variant {variant!r}; choose one of {sorted(VARIANTS)}")
-  config = apply_overrides(PRESETS[name], (*VARIANTS[variant], *overrides))
+  config = PRESETS[name] if world is None else dataclasses.replace(PRESETS[name], world=get_world_config(world))
+  config = apply_overrides(config, (*VARIANTS[variant], *overrides))
   return config.validate()
+
+
+EVALUATION_SECTIONS = ("world", "controller")  # what an evaluation may change in a loaded model's config
+
+
+def evaluation_config(config: Config, world: Optional[str] = None, overrides: Sequence[str] = (),
+                      sections: Sequence[str] = EVALUATION_SECTIONS) -> Config:
+  """The config a trained model (or the expert) is evaluated with: `config` in world preset `world`, `overrides` on top.
+
+  Args:
+    config: a loaded model's config (`mfjax.checkpoints.load_model`), or any
+      `Config` when only its world is read (the expert).
+    world: one of `WORLD_PRESETS` replacing `config.world` (None: keep it).
+    overrides: dotted assignments of the `sections` only, e.g.
+      `"world.traffic.num_vehicles=8"`, `"controller.turn_kp=1.0"`: the
+      network, its sensors and its training are fixed by the params.
+    sections: the top-level sections `overrides` may change.
+
+  Raises:
+    ConfigError: an unknown world, an override outside `sections`, or a bad field value.
+  """
+  if world is not None:
+    config = dataclasses.replace(config, world=get_world_config(world))
+  return apply_overrides(config, overrides, sections=sections).validate()

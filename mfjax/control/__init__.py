@@ -1,8 +1,7 @@
 """mfjax.control: TransFuser's (2022) PID waypoint controller, pure JAX (see pid.py for the equations)."""
 
+from mfjax.configs.controller import ControllerConfig
 from mfjax.control.pid import (
-    ControllerConfig,
-    ControllerConfigError,
     ControllerState,
     acts_this_frame,
     agent_step,
@@ -13,6 +12,7 @@ from mfjax.control.pid import (
     pid_control,
     pid_step,
 )
+from mfjax.exceptions import ControllerConfigError
 
 __all__ = [
     "ControllerConfig", "ControllerConfigError", "ControllerState", "acts_this_frame", "agent_step", "aim_angle",

@@ -4,7 +4,8 @@ from mfjax.eval.metrics import INFRACTION_NAMES, LEADERBOARD_PENALTIES, PENALTIE
 
 __all__ = ["INFRACTION_NAMES", "LEADERBOARD_PENALTIES", "PENALTIES", "aggregate", "route_score"]
 
-from mfjax.eval.suites import LONGSET6, LONGSET6_FULL, SMOKE, SUITES, RouteSpec, Suite, SuiteError, get_suite  # noqa: E402
+from mfjax.eval.suites import LONGSET6, LONGSET6_FULL, SMOKE, SUITES, RouteSpec, Suite, get_suite  # noqa: E402
+from mfjax.exceptions import SuiteError  # noqa: E402
 from mfjax.eval.agents import (  # noqa: E402
     ExpertAgent, ModelAgent, ModelAgentState, ScriptedAgent, ScriptedPlan, model_agent)
 from mfjax.eval.closed_loop import STATUS_NAMES, evaluate  # noqa: E402

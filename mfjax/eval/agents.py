@@ -29,7 +29,7 @@ returns {}.
   (`sensing.route_damage`, patch side model.token_px, key from the route's
   key): blanked camera / BEV patches and the LiDAR points inside them, a
   dropped sensor, or, for 'token' (token models only), MAE masking of the
-  joint tokens. It then drives with `mfjax.agents.ModelDriver`: the network
+  joint tokens. It then drives with `mfjax.agents.ModelDriver` (the PID of `config.controller`): the network
   in driving mode predicts waypoints [T, 2] (vehicle frame, x forward, y
   left), and `mfjax.control.decision_step` turns them and the route's speed
   into controls, held for the decision's frames. Non-finite predictions
@@ -142,8 +142,7 @@ class ModelAgentState:
 class ModelAgent:
   """A MaskFuser-family network driven by TransFuser's PID controller (see module docstring)."""
 
-  config: Config
-  controller: ControllerConfig = ControllerConfig()
+  config: Config  # the network and, in `config.controller`, the PID that drives its waypoints
   name: str = "model"
   params: Any = dataclasses.field(default=None, compare=False, hash=False, repr=False)
   damage: str = "patch"  # a mode of mfjax.sensors.damage.DAMAGE_MODES, applied at each route's mask ratio
@@ -160,6 +159,10 @@ class ModelAgent:
     """Raises ValueError for ratios the damage mode cannot apply ('token': one must stay visible)."""
     if self.damage in TOKEN_MODES:
       check_token_ratios(self.config, ratios)
+
+  @property
+  def controller(self) -> ControllerConfig:
+    return self.config.controller
 
   @property
   def decision_frames(self) -> int:
@@ -181,7 +184,7 @@ class ModelAgent:
 
   @property
   def driver(self) -> ModelDriver:
-    return ModelDriver(self.config, self.controller)
+    return ModelDriver(self.config)
 
   def inputs(self, state: ModelAgentState, obs: dict):
     """[B] observations -> (damaged SensorInput, image mask [B, h, w], BEV mask [B, s, s], token_keep [B, N] or None)."""
@@ -206,10 +209,13 @@ class ModelAgent:
     return action, state.replace(controller=controller, waypoints=waypoints), aux
 
 
-def model_agent(config: Config, params: Any, controller: ControllerConfig = ControllerConfig(), name: str = "model",
-                damage: str = "patch") -> ModelAgent:
-  """A `ModelAgent` holding `params` (from `mfjax.checkpoints.load_model` or `build_model(config).init`)."""
-  return ModelAgent(config=config, controller=controller, name=name, params=params, damage=damage)
+def model_agent(config: Config, params: Any, name: str = "model", damage: str = "patch") -> ModelAgent:
+  """A `ModelAgent` holding `params` (from `mfjax.checkpoints.load_model` or `build_model(config).init`).
+
+  The PID driving its waypoints has `config.controller`'s constants (a loaded
+  model's: those it was trained with, or `--set controller.FIELD=VALUE`).
+  """
+  return ModelAgent(config=config, name=name, params=params, damage=damage)
 
 
 AGENTS = ("expert", "model", "scripted")

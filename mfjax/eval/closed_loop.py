@@ -86,7 +86,7 @@ from mfjax.eval.sensing import make_route_sensor_fn
 from mfjax.eval.suites import Suite
 from mfjax.sensors.observe import SensorConfig
 from mfjax.sim import infractions as inf_lib, outside_lanes
-from mfjax.sim.config import WorldConfig, get_world_config
+from mfjax.configs.world import WorldConfig, get_world_config
 from mfjax.sim.env import DrivingEnv
 
 STATUS_NAMES = {inf_lib.RUNNING: "running", inf_lib.COMPLETED: "completed", inf_lib.DEVIATED: "deviated",

@@ -54,16 +54,13 @@ from typing import Optional
 import jax
 import numpy as np
 
+from mfjax.exceptions import SuiteError
 from mfjax.sensors import conditions as conditions_lib
-from mfjax.sim.config import WorldConfig
+from mfjax.configs.world import WorldConfig
 from mfjax.sim.town_gen import build_towns
 
 NUM_WEATHERS = len(conditions_lib.WEATHER_NAMES)
 NUM_DAYLIGHTS = len(conditions_lib.DAYLIGHT_NAMES)
-
-
-class SuiteError(ValueError):
-  """A suite cannot be resolved on a world (bad name, too few routes); the message names it."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -49,8 +49,9 @@ def parameter_count(config: Config, reconstruct: bool = False) -> int:
   return int(sum(np.prod(leaf.shape) for leaf in jax.tree.leaves(shapes)))
 
 
-def variant_table(preset: str = "paper", variants: Optional[Sequence[str]] = None) -> list[dict]:
-  """One row per variant of `mfjax.configs.VARIANTS`: where the paper reports it, and its size at `preset`.
+def variant_table(preset: str = "paper", variants: Optional[Sequence[str]] = None,
+                  overrides: Sequence[str] = ()) -> list[dict]:
+  """One row per variant of `mfjax.configs.VARIANTS`: where the paper reports it, and its size at `preset` + `overrides`.
 
   Each row: variant, tables (paper tables), row (the row's label there),
   architecture, early_fusion, late_fusion, modalities, driving_params
@@ -61,7 +62,7 @@ def variant_table(preset: str = "paper", variants: Optional[Sequence[str]] = Non
 
   rows = []
   for variant in VARIANTS if variants is None else variants:
-    config = get_config(preset, variant)
+    config = get_config(preset, variant, overrides)
     m = config.model
     tables, row = VARIANT_ROWS[variant]
     rows.append(dict(

@@ -30,7 +30,7 @@ import numpy as np
 from mfjax.sensors.scene import (MATERIAL_BUILDING, MATERIAL_PEDESTRIAN, MATERIAL_POLE, MATERIAL_VEHICLE, MATERIAL_WALL,
                                  Boxes, Cylinders, GroundMap, LightHeads, Scene, make_ground_map)
 from mfjax.sim import lights as lights_lib
-from mfjax.sim.config import WorldConfig
+from mfjax.configs.world import WorldConfig
 from mfjax.sim.town import BUILDING, Town
 from mfjax.sim.world import WorldState
 

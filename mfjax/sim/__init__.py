@@ -3,7 +3,7 @@
 See README.md in this folder for the module layout.
 """
 
-from mfjax.sim.config import WORLD_PRESETS, EgoConfig, ExpertConfig, InfractionConfig, TrafficConfig, WorldConfig, get_world_config
+from mfjax.configs.world import WORLD_PRESETS, EgoConfig, ExpertConfig, InfractionConfig, TrafficConfig, WorldConfig, get_world_config
 from mfjax.sim.dynamics import EgoState, step_ego
 from mfjax.sim.env import INFO_KEYS, METRIC_KEYS, DrivingEnv, default_observation
 from mfjax.sim.expert import ExpertOutput, expert_plan

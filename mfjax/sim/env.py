@@ -38,7 +38,7 @@ import jax.numpy as jnp
 from brax.envs.base import State
 
 from mfjax.sim import expert as expert_lib, geometry, infractions as inf_lib, town_gen, world as world_lib
-from mfjax.sim.config import WorldConfig, get_world_config
+from mfjax.configs.world import WorldConfig, get_world_config
 from mfjax.sim.town import Town
 from mfjax.sim.world import WorldState
 

@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 
 from mfjax.sim import dynamics, geometry, lights as lights_lib, routes as routes_lib, traffic
-from mfjax.sim.config import WorldConfig
+from mfjax.configs.world import WorldConfig
 from mfjax.sim.town import Town
 from mfjax.sim.world import WorldState
 

@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 
 from mfjax.sim import collisions as collisions_lib, lights as lights_lib, outside_lanes as lanes_lib
-from mfjax.sim.config import WorldConfig
+from mfjax.configs.world import WorldConfig
 from mfjax.sim.town import Town
 
 RUNNING, COMPLETED, DEVIATED, BLOCKED, TIMED_OUT = 0, 1, 2, 3, 4

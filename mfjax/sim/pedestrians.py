@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 
 from mfjax.sim import geometry
-from mfjax.sim.config import WorldConfig
+from mfjax.configs.world import WorldConfig
 from mfjax.sim.town import Town
 
 CLEARANCE_M = 18.0  # no crossing starts with a vehicle this close to its midpoint

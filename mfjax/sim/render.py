@@ -23,7 +23,7 @@ import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
 
 from mfjax.sim import lights as lights_lib  # noqa: E402
-from mfjax.sim.config import WorldConfig  # noqa: E402
+from mfjax.configs.world import WorldConfig  # noqa: E402
 from mfjax.sim.town import Town  # noqa: E402
 from mfjax.sim.world import WorldState  # noqa: E402
 
@@ -191,15 +191,15 @@ def unstack(tree, stride: int = 1) -> list:
   return [jax.tree.map(lambda x: np.asarray(x[i]), tree) for i in range(0, length, stride)]
 
 
-def expert_drive(preset: str = "cpu", steps: int = 600, stride: int = 5, seed: int = 0, split: str = "eval"):
+def expert_drive(world: WorldConfig | str = "cpu", steps: int = 600, stride: int = 5, seed: int = 0, split: str = "eval"):
   """(env, worlds, waypoints): the expert driving one env for `steps` steps (one jitted lax.scan), every `stride`-th state.
 
-  `worlds` is a list of unbatched WorldStates (numpy leaves), `waypoints` [len(worlds), W, 2] the expert's plan
+  `world` is a WorldConfig or a world preset name. `worlds` is a list of unbatched WorldStates (numpy leaves), `waypoints` [len(worlds), W, 2] the expert's plan
   in the ego frame at those states.
   """
   from mfjax.sim.env import DrivingEnv  # imported here: env imports this package's modules
 
-  env = DrivingEnv(preset, split=split)
+  env = DrivingEnv(world, split=split)
 
   def body(state, _):
     state = env.step(state, state.info["expert_action"])
@@ -214,8 +214,8 @@ def expert_drive(preset: str = "cpu", steps: int = 600, stride: int = 5, seed: i
   return env, unstack(worlds, stride), np.asarray(waypoints)[::stride]
 
 
-def expert_rollout_gif(path: str, preset: str = "cpu", steps: int = 600, stride: int = 5, seed: int = 0,
+def expert_rollout_gif(path: str, world: WorldConfig | str = "cpu", steps: int = 600, stride: int = 5, seed: int = 0,
                        split: str = "eval") -> None:
   """Drives the expert for `steps` steps in one env (`expert_drive`) and writes every `stride`-th frame."""
-  env, worlds, waypoints = expert_drive(preset, steps, stride, seed, split)
+  env, worlds, waypoints = expert_drive(world, steps, stride, seed, split)
   save_gif(path, env.towns, worlds, env.config, waypoints=waypoints)

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mfjax.sim import geometry
-from mfjax.sim.config import WorldConfig
+from mfjax.configs.world import WorldConfig
 from mfjax.sim.town import LANEFOLLOW, LaneGraph, Routes, Town
 
 PROGRESS_WINDOW = 48  # dense points searched ahead of the current progress index

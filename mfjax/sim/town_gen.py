@@ -31,7 +31,7 @@ import functools
 import numpy as np
 
 from mfjax.sim import routes as routes_lib
-from mfjax.sim.config import WorldConfig
+from mfjax.configs.world import WorldConfig
 from mfjax.sim.town import (BUILDING, GROUND_MARKING, GROUND_ROAD, GROUND_SIDEWALK, LANEFOLLOW, LEFT, RIGHT, STRAIGHT, WALL,
                             LaneGraph, Sidewalks, SpawnPoints, StaticObstacles, Town, TrafficLights, stack_towns)
 

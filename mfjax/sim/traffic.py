@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 
 from mfjax.sim import geometry, lights as lights_lib
-from mfjax.sim.config import WorldConfig
+from mfjax.configs.world import WorldConfig
 from mfjax.sim.town import Town
 
 CORRIDOR_M = 25.0  # look-ahead of the geometric corridor

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 
 from mfjax.sim import (collisions as collisions_lib, dynamics, geometry, infractions as inf_lib, outside_lanes,
                        pedestrians as peds_lib, routes as routes_lib, traffic)
-from mfjax.sim.config import WorldConfig
+from mfjax.configs.world import WorldConfig
 from mfjax.sim.dynamics import EgoState
 from mfjax.sim.town import Town
 

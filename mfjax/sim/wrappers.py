@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from brax.envs.base import State, Wrapper
 from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
 
-from mfjax.sim.config import WorldConfig
+from mfjax.configs.world import WorldConfig
 from mfjax.sim.env import INFO_KEYS, DrivingEnv
 
 

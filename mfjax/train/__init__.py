@@ -31,9 +31,7 @@ from mfjax.train.metrics import MetricsWriter, plot_loss_curves, read_metrics  #
 __all__ += ["Checkpointer", "MetricsWriter", "plot_loss_curves", "read_metrics", "restore_params", "run_training", "synthetic_batch_fn",
             "train_stage"]
 
-from mfjax.checkpoints import CheckpointMismatchError  # noqa: E402
-from mfjax.integrity import IntegrityError  # noqa: E402
-from mfjax.train.run_lock import RunLock, RunLockedError  # noqa: E402
-from mfjax.train.stops import NonFiniteError, TrainingInterrupted  # noqa: E402
+from mfjax.exceptions import CheckpointMismatchError, IntegrityError, NonFiniteError, RunLockedError, TrainingInterrupted  # noqa: E402
+from mfjax.train.run_lock import RunLock  # noqa: E402
 
 __all__ += ["CheckpointMismatchError", "IntegrityError", "NonFiniteError", "RunLock", "RunLockedError", "TrainingInterrupted"]

@@ -50,9 +50,10 @@ from typing import Any, Optional
 import jax
 import orbax.checkpoint as ocp
 
-from mfjax.checkpoints import (RUN_ITEM, CheckpointMismatchError, checkpoint_steps, latest_complete_step, read_params,
+from mfjax.checkpoints import (RUN_ITEM, checkpoint_steps, latest_complete_step, read_params,
                                read_run_item, run_info, verify_step)
-from mfjax.configs import Config, config_differences, config_to_dict
+from mfjax.configs import Config, config_differences, config_to_dict, upgrade_config_dict
+from mfjax.exceptions import CheckpointMismatchError
 from mfjax.integrity import write_checksums, write_json_atomic
 from mfjax.train.run_lock import RunLock
 
@@ -109,7 +110,8 @@ class Checkpointer:
       else:
         saved, where = None, None
       if saved is not None:
-        changed = [d for d in config_differences(saved, current) if d.split(":")[0] not in RESUMABLE_FIELDS]
+        # A config saved before the world and controller sections existed compares as its upgraded form.
+        changed = [d for d in config_differences(upgrade_config_dict(saved), current) if d.split(":")[0] not in RESUMABLE_FIELDS]
         if changed:
           raise CheckpointMismatchError(
               f"--resume with a config that differs from {where} in: {'; '.join(changed)}")

@@ -37,14 +37,11 @@ from typing import Optional
 import numpy as np
 
 from mfjax.configs import Config
+from mfjax.exceptions import DatasetError
 from mfjax.integrity import sha256_file, write_json_atomic
 from mfjax.types import Labels, SensorInput
 
 MANIFEST = "meta.json"
-
-
-class DatasetError(ValueError):
-  """A dataset shard cannot be trained on; the message names the shard and the field."""
 
 
 def _read_manifest(directory: str) -> Optional[dict]:

@@ -6,7 +6,7 @@
     loop, size = programs.warm(loop)                         # frames into the rings, no update
     loop, metrics = programs(loop)                           # collect, then sample + update
 
-* Env: `mfjax.sim` in its training towns, `config.rollout.world` preset,
+* Env: `mfjax.sim` in the training towns of `config.world`,
   batched, auto-reset to fresh scenarios (`FreshAutoResetWrapper`). The env
   itself only computes the cheap default observation and the expert's
   labels; the sensors run in the frame function, i.e. only on recorded
@@ -51,10 +51,9 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from mfjax.agents import ModelDriver
 from mfjax.configs import Config
-from mfjax.control import ControllerConfig
 from mfjax.sensors import SensorConfig, augment, to_model_batch
 from mfjax.sensors.observe import LABEL_PREFIX, episode_key, make_sensor_fn
-from mfjax.sim import create_env, get_world_config
+from mfjax.sim import create_env
 from mfjax.train.behaviour import BehaviourPolicy, BehaviourState
 from mfjax.train.frame_store import compact_frames, expand_frames
 from mfjax.train.parallel import DATA_AXIS
@@ -79,20 +78,22 @@ class DrivingWorld:
   None for frames outside training (the imitation behaviour, no augmentation).
   """
 
-  def __init__(self, config: Config, controller: ControllerConfig = ControllerConfig(), stage=None):
+  def __init__(self, config: Config, stage=None):
     self.config = config.validate()
     self.stage = stage
     self.dagger_beta, self.action_noise = config.rollout.behaviour(stage)
     self.rotate_lidar = stage == "imitation" and config.train.lidar_rotation_deg > 0.0 and \
         config.train.lidar_rotation_prob > 0.0
     self.rollout_config = config.rollout
-    self.world_config = get_world_config(config.rollout.world)
+    self.world_config = config.world
     self.env = create_env(self.world_config, batch_size=None, split="train")
     self.towns = self.env.unwrapped.towns
     self.sensor_fn = make_sensor_fn(SensorConfig(config), self.world_config)
-    # The rollout holds each action for rollout.action_repeat sim frames, so the controller counts those.
-    self.controller_config = dataclasses.replace(controller, action_repeat=config.rollout.action_repeat)
-    self.behaviour = BehaviourPolicy(ModelDriver(config, self.controller_config), self.dagger_beta, self.action_noise,
+    # The rollout holds each action for rollout.action_repeat sim frames, so the learner's controller
+    # (config.controller otherwise) counts those.
+    self.controller_config = dataclasses.replace(config.controller, action_repeat=config.rollout.action_repeat)
+    driver_config = dataclasses.replace(config, controller=self.controller_config)
+    self.behaviour = BehaviourPolicy(ModelDriver(driver_config), self.dagger_beta, self.action_noise,
                                      to_vehicle=self.unrotate_waypoints if self.rotate_lidar else None)
 
   # -- the pieces of make_train_iteration ------------------------------------

@@ -50,12 +50,13 @@ from typing import Any, Literal, Optional
 import jax
 from tqdm.auto import tqdm
 
-from mfjax.configs import Config, ConfigError, TrainConfig
+from mfjax.configs import Config, TrainConfig
+from mfjax.exceptions import NonFiniteError, TrainingInterrupted
 from mfjax.train.checkpoint import Checkpointer, check_init_from, restore_params
 from mfjax.train.metrics import MetricsWriter, plot_loss_curves
 from mfjax.train.parallel import check_divisible, data_mesh, parallel_update, replicate, shard_batch
 from mfjax.train.state import TrainState, config_initialiser, example_inputs, program_config
-from mfjax.train.stops import NonFiniteError, StopSignals, TrainingInterrupted, first_non_finite
+from mfjax.train.stops import StopSignals, first_non_finite
 from mfjax.train.step import Stage, make_update_fn
 from mfjax.types import Labels, SensorInput
 
@@ -174,15 +175,6 @@ def _crossed(before: int, after: int, every: int) -> bool:
   return after // every > before // every
 
 
-def check_world(config: Config) -> None:
-  """Raises ConfigError when rollout.world names no world preset (before anything is written or compiled)."""
-  from mfjax.sim.config import WORLD_PRESETS
-
-  if config.rollout.world not in WORLD_PRESETS:
-    raise ConfigError(f"rollout.world={config.rollout.world!r} is not a world preset; choose one of "
-                      f"{sorted(WORLD_PRESETS)}")
-
-
 def run_training(
     config: Config,
     stage: Stage,
@@ -212,7 +204,6 @@ def run_training(
   if in_loop and mode != "shard_map":
     raise ValueError("in-loop rollouts run under shard_map; mode='pmap' is for batch_fn (offline) data")
   if in_loop:
-    check_world(config)
     per_call = config.rollout.updates_per_iteration
     for name, value in (("train.steps", train.steps), ("stop_at", stop_at)):
       if value is not None and value % per_call:
@@ -252,14 +243,13 @@ def train_stage(config: Config, stage: Stage, run_dir: str, *, resume: bool = Fa
 
   Refuses, before anything is written or compiled, a `resume` of a missing
   `run_dir`, an `init_from` without checkpoints/ (or of another network) and
-  an unknown `rollout.world`; trains in the loop, or on the recorded shards
+  a config field that cannot work (ConfigError, the world section's included); trains in the loop, or on the recorded shards
   in `dataset` (`mfjax.train.dataset.ShardDataset`); then plots
   RUN/metrics.jsonl to RUN/loss_curves.png.
   """
   if resume and not os.path.isdir(run_dir):
     raise FileNotFoundError(f"--resume: {run_dir} does not exist; drop --resume to start a new run there")
-  if dataset is None:
-    check_world(config)
+  config.validate()  # every section, the world's included
   if init_from is not None:
     if not os.path.isdir(os.path.join(init_from, "checkpoints")):
       raise FileNotFoundError(f"--init_from {init_from}: no checkpoints/ there (expected a training run directory)")

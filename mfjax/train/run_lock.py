@@ -19,11 +19,9 @@ import time
 import warnings
 from typing import Optional
 
+from mfjax.exceptions import RunLockedError
+
 LOCK_FILE = "run.lock"
-
-
-class RunLockedError(RuntimeError):
-  """Another live process holds the run directory; the message names it."""
 
 
 def _alive(pid: int) -> bool:

@@ -5,11 +5,11 @@
   reduced to one scalar inside the compiled step). The loop keeps each call's
   metrics on the device and reads them only when it logs or saves, so the
   check costs no extra host sync; `first_non_finite` names the first bad step
-  and the terms that went bad, and the run raises `NonFiniteError` before
+  and the terms that went bad, and the run raises `mfjax.exceptions.NonFiniteError` before
   saving that state.
 * Signals: `StopSignals` turns the first SIGINT or SIGTERM into a request
   the loop sees after the current step (it then saves a final checkpoint,
-  waits for the async saves and raises `TrainingInterrupted`); a second one
+  waits for the async saves and raises `mfjax.exceptions.TrainingInterrupted`); a second one
   of the same kind interrupts at once (KeyboardInterrupt / the default).
 """
 
@@ -19,23 +19,6 @@ import math
 import signal
 import threading
 from typing import Any, Optional
-
-EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}  # 128 + signal number, as shells report them
-
-
-class NonFiniteError(FloatingPointError):
-  """Training produced a NaN or inf; the message names the step, the terms and the last finite checkpoint."""
-
-  exit_code = 3
-
-
-class TrainingInterrupted(Exception):
-  """The run stopped on a signal after saving a final checkpoint; `exit_code` is 130 (SIGINT) or 143 (SIGTERM)."""
-
-  def __init__(self, message: str, signum: int):
-    super().__init__(message)
-    self.signum = signum
-    self.exit_code = EXIT_CODES.get(signum, 128 + int(signum))
 
 
 def first_non_finite(history: list[tuple[int, dict]]) -> Optional[tuple[int, list[str]]]:

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import pytest
 
 from mfjax.sim import WORLD_PRESETS, DrivingEnv, get_world_config
-from mfjax.sim.config import WorldConfigError
+from mfjax.configs.world import WorldConfigError
 
 
 def test_presets_validate_and_hold_out_towns():

@@ -7,7 +7,7 @@ import pytest
 from synthetic_road import ROUTE_LENGTH, path, synthetic_town
 
 from mfjax.sim import collisions, infractions, lights, traffic
-from mfjax.sim.config import get_world_config
+from mfjax.configs.world import get_world_config
 from mfjax.sim.dynamics import EgoState
 
 FULL_THROTTLE = jnp.array([0.0, 1.0, 0.0], jnp.float32)

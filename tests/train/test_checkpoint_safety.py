@@ -12,11 +12,10 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from mfjax.checkpoints import CheckpointMismatchError, read_params, run_info
+from mfjax.checkpoints import read_params, run_info
 from mfjax.configs import config_to_dict, get_config
-from mfjax.integrity import IntegrityError
+from mfjax.exceptions import CheckpointMismatchError, IntegrityError, RunLockedError
 from mfjax.train.checkpoint import Checkpointer, restore_params
-from mfjax.train.run_lock import RunLockedError
 
 
 def _state(value=1.0):

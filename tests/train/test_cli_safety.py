@@ -15,7 +15,7 @@ from mfjax.errors import exit_code
 from mfjax.train.checkpoint import Checkpointer
 from experiments.training_cli import run
 from mfjax.train.run_lock import LOCK_FILE
-from mfjax.train.stops import NonFiniteError, TrainingInterrupted
+from mfjax.exceptions import NonFiniteError, TrainingInterrupted
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -30,8 +30,11 @@ def test_a_bad_config_field_prints_one_line_and_exits_2(tmp_path, capsys):
   out = tmp_path / "run"
   assert run("pretrain", ["--config", "tiny", "--set", "model.vit_layer=2", "--out_dir", str(out)], prog="p") == 2
   assert _error_line(capsys).startswith("p: error: override model.vit_layer: ModelConfig has no field 'vit_layer'")
-  assert run("pretrain", ["--config", "tiny", "--set", "rollout.world=nope", "--out_dir", str(out)], prog="p") == 2
-  assert "rollout.world='nope' is not a world preset; choose one of ['cpu', 'paper', 'tiny']" in _error_line(capsys)
+  assert run("pretrain", ["--config", "tiny", "--set", "world.traffic.num_vehicles=0", "--out_dir", str(out)], prog="p") == 2
+  assert "traffic: need at least one vehicle and pedestrian slot" in _error_line(capsys)
+  with pytest.raises(SystemExit) as exit:
+    run("pretrain", ["--config", "tiny", "--world", "nope", "--out_dir", str(out)], prog="p")
+  assert exit.value.code == 2 and "--world: invalid choice: 'nope'" in capsys.readouterr().err
   assert run("pretrain", ["--config", "tiny", "--set", "optimizer.learning_rate=1e999", "--out_dir", str(out)]) == 2
   assert "optimizer.learning_rate must be finite and > 0, got inf" in _error_line(capsys)
   assert not out.exists()  # nothing written
@@ -93,10 +96,13 @@ def test_importing_the_world_prints_no_optional_backend_noise():
   assert "Failed to import" not in out.stdout + out.stderr
 
 
-def test_run_training_refuses_an_unknown_world_before_writing(tmp_path):
-  from mfjax.configs import ConfigError
+def test_run_training_refuses_a_bad_world_before_writing(tmp_path):
+  import dataclasses
+
+  from mfjax.configs import ConfigError, get_world_config
   from mfjax.train.loop import run_training
 
-  with pytest.raises(ConfigError, match="rollout.world='nope'"):
-    run_training(get_config("tiny", overrides=["rollout.world=nope"]), "pretrain", str(tmp_path / "run"))
+  world = dataclasses.replace(get_world_config("tiny"), num_eval_towns=0)  # not validated until the run starts
+  with pytest.raises(ConfigError, match="num_eval_towns"):
+    run_training(dataclasses.replace(get_config("tiny"), world=world), "pretrain", str(tmp_path / "run"))
   assert not (tmp_path / "run").exists()

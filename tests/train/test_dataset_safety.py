@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from mfjax.configs import get_config
-from mfjax.train.dataset import DatasetError, ShardDataset, write_shard
+from mfjax.exceptions import DatasetError
+from mfjax.train.dataset import ShardDataset, write_shard
 from mfjax.types import Labels, SensorInput
 
 

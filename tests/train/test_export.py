@@ -46,7 +46,8 @@ def test_a_saved_run_exports_to_a_driving_model_with_the_same_waypoints(tmp_path
     load_model(str(tmp_path))
   (tmp_path / "model" / "config.json").write_text(json.dumps({"model": {"stem_widht": 8}}))
   from mfjax.configs import ConfigError
-  from mfjax.integrity import IntegrityError, write_checksums
+  from mfjax.exceptions import IntegrityError
+  from mfjax.integrity import write_checksums
 
   with pytest.raises(IntegrityError, match="config.json is corrupted"):  # an edited file no longer matches
     load_driving_model(str(tmp_path / "model"))

@@ -8,7 +8,8 @@ import shutil
 import pytest
 
 from mfjax.checkpoints import EMBEDDED_MODEL, MODEL_FILES, load_driving_model
-from mfjax.integrity import CHECKSUMS, IntegrityError, verify_checksums
+from mfjax.exceptions import IntegrityError
+from mfjax.integrity import CHECKSUMS, verify_checksums
 
 pytestmark = pytest.mark.skipif(not os.path.exists(os.path.join(EMBEDDED_MODEL, "params.msgpack")),
                                 reason="no embedded model in this checkout")

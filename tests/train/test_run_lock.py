@@ -8,7 +8,8 @@ import sys
 
 import pytest
 
-from mfjax.train.run_lock import LOCK_FILE, RunLock, RunLockedError, read_lock
+from mfjax.exceptions import RunLockedError
+from mfjax.train.run_lock import LOCK_FILE, RunLock, read_lock
 
 
 def test_a_second_writer_is_refused_and_the_lock_names_its_owner(tmp_path):

@@ -18,7 +18,8 @@ from mfjax.train.checkpoint import Checkpointer
 from mfjax.train.loop import train_loop
 from mfjax.train.metrics import MetricsWriter, read_metrics
 from mfjax.train.step import all_finite
-from mfjax.train.stops import NonFiniteError, TrainingInterrupted, first_non_finite
+from mfjax.exceptions import NonFiniteError, TrainingInterrupted
+from mfjax.train.stops import first_non_finite
 
 
 @flax.struct.dataclass

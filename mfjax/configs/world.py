@@ -1,4 +1,11 @@
-"""`WorldConfig`: every size, constant and rate of the driving world, as data.
+"""`WorldConfig`: every size, constant and rate of the driving world (`mfjax.sim`), as data.
+
+It is the `world` section of the run config (`Config.world`), so a dotted
+override reaches every field (`world.traffic.num_vehicles=32`,
+`world.expert.cruise_speed=6.0`); `get_config(..., world='tiny')` (the
+`--world NAME` flag of every command) swaps in a whole preset. This module
+imports nothing but the standard library and `mfjax.exceptions`, so
+configs stay cheap to import.
 
 Presets (`WORLD_PRESETS`):
   * `paper`: 8 towns of 5 x 5 junctions (about 420 m square), 64 vehicles and
@@ -18,11 +25,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from mfjax.configs.base import ConfigError
-
-
-class WorldConfigError(ConfigError):
-  """A world config field has a value that cannot work; the message names it."""
+from mfjax.exceptions import WorldConfigError
 
 
 def _check(condition: bool, message: str) -> None:
