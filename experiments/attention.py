@@ -8,7 +8,8 @@ loop's sensors, the route's weather), runs the network once in driving mode
 (optionally with --damage token at --ratio) and paints, for each query token,
 the head-averaged attention weights that the chosen ViT block used (sown in
 `mfjax.layers.attention`, not recomputed) over the patches of the camera and
-the BEV. See mfjax/viz/attention.py.
+the BEV. --world picks the world preset of the route (default cpu) and
+--set changes its fields (`world.*`). See mfjax/viz/attention.py.
 """
 
 from __future__ import annotations
@@ -16,13 +17,16 @@ from __future__ import annotations
 import argparse
 import os
 
+from . import config_flags
+
 
 def main(argv=None) -> str:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--checkpoint", default=None, help="training run or exported model (default: the embedded cpu model)")
   parser.add_argument("--step", type=int, default=None)
   parser.add_argument("--suite", default="smoke")
-  parser.add_argument("--world", choices=("cpu", "paper", "tiny"), default="cpu")
+  config_flags.add_world(parser, "cpu", " of the route")
+  config_flags.add_set(parser, "world.traffic.num_vehicles=8", "overrides of the world")
   parser.add_argument("--route", type=int, default=0, help="suite route index (its first frame)")
   parser.add_argument("--query", action="append", default=None,
                       help="bev:ROW,COL or image:ROW,COL token (repeatable; default: the BEV token ahead of the ego "
@@ -37,12 +41,14 @@ def main(argv=None) -> str:
   import numpy as np
 
   from mfjax.checkpoints import EMBEDDED_MODEL, load_model
+  from mfjax.configs import evaluation_config
   from mfjax.eval import get_suite, model_agent
-  from mfjax.eval.closed_loop import as_world, episodes, get_loop, initial_carry
+  from mfjax.eval.closed_loop import episodes, get_loop, initial_carry
   from mfjax.sensors.damage import check_token_ratios
   from mfjax.viz.attention import default_queries, joint_attention, parse_query, plot_attention
 
   config, params, label = load_model(args.checkpoint or EMBEDDED_MODEL, args.step)
+  config = evaluation_config(config, args.world, args.set, sections=("world",))
   try:
     queries = [parse_query(q, config) for q in args.query] if args.query else default_queries(config)
     if args.damage == "token":
@@ -51,7 +57,7 @@ def main(argv=None) -> str:
       raise ValueError(f"--layer {args.layer}: the ViT has {config.model.vit_layers} blocks")
   except ValueError as error:
     parser.error(str(error))
-  suite, world = get_suite(args.suite), as_world(args.world)
+  suite, world = get_suite(args.suite), config.world
   agent = model_agent(config, params, damage="token" if args.damage == "token" else "patch")
   batch = [ep for ep in episodes(suite, world, [0.0], 1) if ep.spec.index == args.route]
   if not batch:

@@ -34,6 +34,8 @@ cheaper network and the pool together. Its episodes end at other times, so
 that model on the same suite, world, ratios and repeats (`experiments.closed_loop`
 writes one), for its chunk count and its own route-seconds.
 `--split` adds `time_split`'s sensors / model (damage, network, controller) / sim split.
+`--world` picks the world preset (default cpu) and `--set` changes its fields
+(`world.*`) and the models' controller (`controller.*`).
 """
 
 from __future__ import annotations
@@ -43,6 +45,8 @@ import math
 import time
 from collections.abc import Sequence
 from typing import Any, Optional
+
+from . import config_flags
 
 
 def time_split(agent, suite, mask_ratio: float | Sequence[float] = 0.0, repeats: int = 1,
@@ -117,7 +121,9 @@ def time_split(agent, suite, mask_ratio: float | Sequence[float] = 0.0, repeats:
 def main(argv=None) -> dict:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--suite", default="longset6")
-  parser.add_argument("--world", default="cpu")
+  config_flags.add_world(parser, "cpu")
+  config_flags.add_set(parser, "world.traffic.num_vehicles=8 controller.turn_kp=1.0",
+                       "overrides of the world and of the models' controller")
   parser.add_argument("--checkpoint", default=None, help="exported model or run dir (default: the embedded model)")
   parser.add_argument("--mask_ratios", default="0,0.25,0.5,0.75")
   parser.add_argument("--repeats", type=int, default=1)
@@ -139,12 +145,14 @@ def main(argv=None) -> dict:
 
   from mfjax.checkpoints import EMBEDDED_MODEL, load_model
   from mfjax.eval import evaluate, get_suite, model_agent
-  from mfjax.eval.closed_loop import DEFAULT_SLOTS, as_world
+  from mfjax.configs import Config, evaluation_config
+  from mfjax.eval.closed_loop import DEFAULT_SLOTS
 
   suite = get_suite(args.suite)
+  world = evaluation_config(Config(), args.world, args.set).world
   ratios = [float(x) for x in args.mask_ratios.split(",")]
   slots = DEFAULT_SLOTS if args.slots is None else args.slots
-  episodes = len(suite.routes(as_world(args.world))) * len(ratios) * args.repeats
+  episodes = len(suite.routes(world)) * len(ratios) * args.repeats
   if slots >= episodes:
     raise SystemExit(f"--slots {slots} >= the {episodes} episodes ({args.suite} routes x {len(ratios)} ratios x "
                      f"{args.repeats} repeats): the pool would refill nothing and both modes would run the same "
@@ -153,18 +161,20 @@ def main(argv=None) -> dict:
   if args.old_checkpoint and args.old == "chunks":
     if not args.old_results:
       raise SystemExit("--old_checkpoint with --old chunks needs --old_results FILE:AGENT (the old model's end times)")
-    old_end_times = _recorded_end_times(args.old_results, suite, ratios, args.repeats, as_world(args.world).name)
+    old_end_times = _recorded_end_times(args.old_results, suite, ratios, args.repeats, world.name)
   config, params, label = load_model(args.checkpoint or EMBEDDED_MODEL)
+  config = evaluation_config(config, args.world, args.set)
   agent = model_agent(config, params, name=label)
   old_agent, old_label = agent, label
   if args.old_checkpoint:
     old_config, old_params, old_label = load_model(args.old_checkpoint)
+    old_config = evaluation_config(old_config, args.world, args.set)
     old_agent = model_agent(old_config, old_params, name=old_label)
   common = dict(chunk_s=args.chunk_s, verbose=not args.quiet)
-  print(f"devices {jax.devices()}  suite {suite.tag}  world {args.world}  model {label} ({config.name})  "
+  print(f"devices {jax.devices()}  suite {suite.tag}  world {world.name}  model {label} ({config.name})  "
         f"old mode: {old_label}  ratios {ratios} x repeats {args.repeats}", flush=True)
 
-  new = evaluate(agent, suite, ratios, args.repeats, args.world, slots=slots, **common)
+  new = evaluate(agent, suite, ratios, args.repeats, world, slots=slots, **common)
   t = new["timing"]
   end_times = np.array([r["end_time_s"] for r in new["routes"]])
   route_s = float(end_times.sum())
@@ -172,11 +182,11 @@ def main(argv=None) -> dict:
   old_route_s = float(old_ends.sum())
   old_chunks = math.ceil(float(old_ends.max()) / t["chunk_s"] - 1e-6)
   if args.old == "full":
-    old = evaluate(old_agent, suite, ratios, args.repeats, args.world, slots=None, **common)
+    old = evaluate(old_agent, suite, ratios, args.repeats, world, slots=None, **common)
     o = old["timing"]
     differ = None if args.old_checkpoint else sum(a != b for a, b in zip(old["routes"], new["routes"]))
   else:
-    old = evaluate(old_agent, suite, ratios, args.repeats, args.world, slots=None,
+    old = evaluate(old_agent, suite, ratios, args.repeats, world, slots=None,
                    max_time_s=args.old_chunks * t["chunk_s"], chunk_s=args.chunk_s, verbose=False)
     o = dict(old["timing"])
     o["wall_s"] = old_chunks * float(np.median(o["chunk_wall_s"]))
@@ -207,7 +217,7 @@ def main(argv=None) -> dict:
         + ("" if differ is None else f";  episodes whose results differ between the modes: {differ}"))
   out = {"old": o, "new": t, "speedup": speedup, "episodes_differing": differ}
   if args.split:
-    split = time_split(agent, suite, ratios, args.repeats, args.world, decisions=args.decisions, trials=args.trials,
+    split = time_split(agent, suite, ratios, args.repeats, world, decisions=args.decisions, trials=args.trials,
                        slots=slots)
     print(f"per decision ({split['decision_s']:.2f} s of sim) for a batch of {split['batch']}, median of {args.trials}:")
     for key in ("sensors_ms", "model_ms", "sim_ms"):

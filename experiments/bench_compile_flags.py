@@ -1,6 +1,7 @@
 """Benchmark (not a test): what XLA CPU's optimisation level costs in compile time and buys in run time.
 
-    python -m experiments.bench_compile_flags                       # tiny preset, levels 0,1,3
+    python -m experiments.bench_compile_flags                       # tiny config, levels 0,1,3
+    python -m experiments.bench_compile_flags --config cpu --set train.batch_size=8
     python -m experiments.bench_compile_flags --levels 0,1 --scan_steps 20 --repeats 3
     python -m experiments.bench_compile_flags --levels 0,1 --programs init,update --extra xla_cpu_use_fusion_emitters=false
 
@@ -35,6 +36,8 @@ from mfjax.configs import get_config
 from mfjax.models import build_model
 from mfjax.train import create_train_state, init_train_state, make_optimizer, make_update_fn, synthetic_batch_fn
 
+from . import config_flags
+
 
 def _compile_and_time(fn, args, options, repeats):
   start = time.perf_counter()
@@ -64,7 +67,8 @@ def _parse_extra(text: str) -> dict:
 
 def main(argv=None):
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  parser.add_argument("--preset", default="tiny")
+  config_flags.add_config(parser, "tiny")
+  config_flags.add_set(parser, "train.batch_size=8")
   parser.add_argument("--levels", default="0,1,3", help="comma-separated xla_backend_optimization_level values")
   parser.add_argument("--scan_steps", type=int, default=20)
   parser.add_argument("--repeats", type=int, default=3)
@@ -73,7 +77,7 @@ def main(argv=None):
   parser.add_argument("--extra", action="append", default=[], help="xla_KEY=VALUE[,...]: another row set")
   args = parser.parse_args(argv)
 
-  config = get_config(args.preset)
+  config = get_config(args.config, overrides=args.set)
   model = build_model(config)
   optimizer = make_optimizer(config.optimizer, 1000)
   inputs, labels = synthetic_batch_fn(config)(0)
@@ -90,7 +94,7 @@ def main(argv=None):
       return state, metrics["total"]
     return jax.lax.scan(body, state, None, length=args.scan_steps)
 
-  print(f"{args.preset} preset, batch {inputs.batch_size}, backend {jax.default_backend()}, "
+  print(f"{args.config} preset, batch {inputs.batch_size}, backend {jax.default_backend()}, "
         f"expensive LLVM passes {args.expensive_passes}, {args.repeats} repeats")
   extras = [{}] + [_parse_extra(text) for text in args.extra]
   wanted = set(args.programs.split(","))

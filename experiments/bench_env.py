@@ -1,7 +1,8 @@
 """Env steps/s of the driving world (no sensors) for batch 1, 16, 64, 256.
 
-    python -m experiments.bench_env [--preset paper] [--steps 100] [--no-expert]
-    python -m experiments.bench_env --preset cpu --lane-search   # share of a step the outside-lanes search costs
+    python -m experiments.bench_env [--world paper] [--steps 100] [--no-expert]
+    python -m experiments.bench_env --world cpu --lane-search   # share of a step the outside-lanes search costs
+    python -m experiments.bench_env --world cpu --set world.traffic.num_vehicles=64
 
 For each batch size B a rollout of `steps` steps of `DrivingEnv` under jit +
 vmap + lax.scan (random actions, so every code path runs) is compiled once,
@@ -19,14 +20,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mfjax.configs import Config, WorldConfig, evaluation_config
 from mfjax.sim import outside_lanes
 from mfjax.sim.env import DrivingEnv
 
+from . import config_flags
 
-def benchmark_env(preset: str = "paper", batch_sizes=(1, 16, 64, 256), steps: int = 100, repeats: int = 3,
+
+def benchmark_env(world: WorldConfig | str = "paper", batch_sizes=(1, 16, 64, 256), steps: int = 100, repeats: int = 3,
                   compute_expert: bool = True, verbose: bool = True) -> dict[int, float]:
-  """Returns {batch size: median env steps/s}."""
-  env = DrivingEnv(preset, split="train", compute_expert=compute_expert)
+  """Returns {batch size: median env steps/s} of `world` (a WorldConfig or a world preset name)."""
+  env = DrivingEnv(world, split="train", compute_expert=compute_expert)
   results = {}
   for batch in batch_sizes:
 
@@ -59,7 +63,7 @@ def benchmark_env(preset: str = "paper", batch_sizes=(1, 16, 64, 256), steps: in
   return results
 
 
-def benchmark_lane_search(preset: str = "cpu", batch: int = 64, calls: int = 20, repeats: int = 5,
+def benchmark_lane_search(world: WorldConfig | str = "cpu", batch: int = 64, calls: int = 20, repeats: int = 5,
                           verbose: bool = True) -> dict[str, float]:
   """ms per call of one batched `env.step` (no expert) and of the outside-lanes nearest-lane search alone.
 
@@ -67,7 +71,7 @@ def benchmark_lane_search(preset: str = "cpu", batch: int = 64, calls: int = 20,
   process (median of `repeats` x `calls` calls), so their ratio is the share
   of the step the exact search over every lane segment costs.
   """
-  env = DrivingEnv(preset, split="eval", compute_expert=False)
+  env = DrivingEnv(world, split="eval", compute_expert=False)
   state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
   step = jax.jit(jax.vmap(env.step))
   action = jnp.tile(jnp.array([0.0, 0.5, 0.0]), (batch, 1))
@@ -86,25 +90,27 @@ def benchmark_lane_search(preset: str = "cpu", batch: int = 64, calls: int = 20,
 
   out = {"step_ms": median_ms(lambda: step(state, action)), "lane_search_ms": median_ms(lambda: search(state.pipeline_state))}
   if verbose:
-    print(f"{preset}, batch {batch}: env.step {out['step_ms']:.1f} ms, nearest-lane search {out['lane_search_ms']:.1f} ms "
+    print(f"{env.config.name}, batch {batch}: env.step {out['step_ms']:.1f} ms, nearest-lane search {out['lane_search_ms']:.1f} ms "
           f"({100.0 * out['lane_search_ms'] / out['step_ms']:.0f} % of the step)", flush=True)
   return out
 
 
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  parser.add_argument("--preset", default="paper", help="world preset: paper | cpu | tiny")
+  config_flags.add_world(parser, "paper")
+  config_flags.add_set(parser, "world.traffic.num_vehicles=64", "overrides of the world")
   parser.add_argument("--batches", default="1,16,64,256")
   parser.add_argument("--steps", type=int, default=100)
   parser.add_argument("--repeats", type=int, default=3)
   parser.add_argument("--no-expert", action="store_true", help="skip the expert labels in info")
   parser.add_argument("--lane-search", action="store_true", help="time env.step vs its nearest-lane search (batch 64)")
   args = parser.parse_args()
+  world = evaluation_config(Config(), args.world, args.set, sections=("world",)).world
   if args.lane_search:
-    benchmark_lane_search(args.preset)
+    benchmark_lane_search(world)
     return
-  print(f"devices: {jax.devices()}  preset: {args.preset}  expert labels: {not args.no_expert}")
-  benchmark_env(args.preset, tuple(int(b) for b in args.batches.split(",")), args.steps, args.repeats,
+  print(f"devices: {jax.devices()}  world: {args.world}  expert labels: {not args.no_expert}")
+  benchmark_env(world, tuple(int(b) for b in args.batches.split(",")), args.steps, args.repeats,
                 compute_expert=not args.no_expert)
 
 

@@ -1,9 +1,10 @@
 """Benchmark (not a test): MaskFuser forward and forward+backward time and FLOPs.
 
     python -m experiments.bench_model                       # cpu and paper presets
-    python -m experiments.bench_model --presets cpu --batch 16
+    python -m experiments.bench_model --configs cpu --batch 16
     python -m experiments.bench_model --variants                  # every row of mfjax.configs.VARIANTS, cpu + paper
-    python -m experiments.bench_model --variants maskfuser transfuser --presets cpu
+    python -m experiments.bench_model --variants maskfuser transfuser --configs cpu
+    python -m experiments.bench_model --configs cpu --set model.dtype=bfloat16
 
 With --variants (none named = all), one table instead, per preset and
 variant: parameters of the driving path and in total (with the MAE decoder;
@@ -31,11 +32,11 @@ from mfjax.models import MaskFuser
 from mfjax.objective import objective
 from mfjax.synthetic import random_batch
 
-from . import benchmarking
+from . import benchmarking, config_flags
 
 
-def bench_preset(name: str, batch: int, repeats: int, peak: float) -> list[dict]:
-  config = get_config(name)
+def bench_preset(name: str, batch: int, repeats: int, peak: float, overrides=()) -> list[dict]:
+  config = get_config(name, overrides=overrides)
   model = MaskFuser(config)
   inputs, labels = random_batch(jax.random.key(0), config, batch)
   params = jax.jit(lambda x: model.init({"params": jax.random.key(1), "masking": jax.random.key(2)}, x, 0.75, True))(inputs)
@@ -67,14 +68,14 @@ def random_params(config, inputs):
   return jax.tree.map(lambda s: jax.numpy.asarray(0.02 * gen.standard_normal(s.shape), s.dtype), shapes)
 
 
-def bench_variants(preset: str, variants, repeats: int, batches=(1, 16)) -> list[dict]:
+def bench_variants(preset: str, variants, repeats: int, batches=(1, 16), overrides=()) -> list[dict]:
   """One row per variant: params (driving, total), GFLOP per frame, ms per call at each batch."""
   from mfjax.models import build_model, variant_table
   from mfjax.synthetic import random_sensor_input
 
   rows = []
-  for row in variant_table(preset, variants):
-    config = get_config(preset, row["variant"])
+  for row in variant_table(preset, variants, overrides):
+    config = get_config(preset, row["variant"], overrides)
     model = build_model(config)
     forward = jax.jit(lambda p, x: model.apply(p, x)[0])
     params = None
@@ -104,7 +105,8 @@ def _variant_line(r: dict, batches) -> str:
 
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--presets", default="cpu,paper", help="comma-separated presets")
+  config_flags.add_configs(parser, "cpu,paper")
+  config_flags.add_set(parser, "model.dtype=bfloat16", "overrides of every config")
   parser.add_argument("--variants", nargs="*", default=None, help="variant table mode: these variants (none = all)")
   parser.add_argument("--batch", type=int, default=0, help="batch size (default: 16 for cpu/tiny, 1 for paper)")
   parser.add_argument("--repeats", type=int, default=5, help="timed calls per case (median reported)")
@@ -117,15 +119,15 @@ def main() -> None:
       parser.error(f"unknown variants {unknown}; choose from {', '.join(VARIANTS)}")
     print(f"devices: {jax.devices()}; driving forward, random weights, median of {args.repeats} calls")
     print(_variant_header((1, 16)))
-    for name in args.presets.split(","):
-      bench_variants(name, args.variants or None, args.repeats)
+    for name in args.configs.split(","):
+      bench_variants(name, args.variants or None, args.repeats, overrides=args.set)
     return
   peak = benchmarking.matmul_peak_flops()
   print(f"devices: {jax.devices()}  fp32 matmul peak (2048^2, median): {peak / 1e9:.1f} GFLOP/s")
   print(f"{'preset':7} {'case':22} {'batch':>5} {'params':>8} {'ms (median)':>12} {'GFLOP':>9} {'GFLOP/s':>9} {'of peak':>8}")
-  for name in args.presets.split(","):
+  for name in args.configs.split(","):
     batch = args.batch or (1 if name == "paper" else 16)
-    for row in bench_preset(name, batch, args.repeats, peak):
+    for row in bench_preset(name, batch, args.repeats, peak, args.set):
       print(f"{row['preset']:7} {row['case']:22} {row['batch']:5d} {row['params_m']:7.1f}M {row['ms']:12.1f} "
             f"{row['gflop']:9.2f} {row['gflops_per_s']:9.1f} {100 * row['peak_fraction']:7.1f}%")
 

@@ -1,11 +1,13 @@
 """Sensor throughput benchmark (not a test): frames/s of camera + labels + LiDAR + BEV labels.
 
-    nice -n 10 python experiments/bench_sensors.py                  # cpu preset, batch 1 / 16 / 64, + paper
-    nice -n 10 python experiments/bench_sensors.py --batch 64 --parts
-    nice -n 10 python experiments/bench_sensors.py --devices 2          # the batch split over both cores
+    nice -n 10 python -m experiments.bench_sensors                  # cpu config, batch 1 / 16 / 64, + paper
+    nice -n 10 python -m experiments.bench_sensors --batch 64 --parts
+    nice -n 10 python -m experiments.bench_sensors --devices 2      # the batch split over both cores
+    nice -n 10 python -m experiments.bench_sensors --config tiny --world cpu --paper-batch
 
 Scenes come from the real sim (`scene_from_world` on freshly reset envs of
-the matching world preset), with a random weather/light preset per env.
+each config's world, or of `--world`), with a random weather/light preset per env.
+`--set` applies to every config (the cpu one and the paper one).
 Each measurement compiles once, then times `--repeats` runs of a jitted
 `lax.scan` over `--frames / batch` steps and reports the median. Every step
 moves each scene by a random sub-centimetre offset and draws fresh noise keys
@@ -49,7 +51,9 @@ from mfjax.sensors.camera import downsample_labels, render_camera, scene_primiti
 from mfjax.sensors.from_world import ground_map, scene_from_world  # noqa: E402
 from mfjax.sensors.lidar import lidar_bev, scan_lidar  # noqa: E402
 from mfjax.sensors.observe import SensorConfig, render_frame  # noqa: E402
-from mfjax.sim import build_towns, get_world_config, reset_world  # noqa: E402
+from mfjax.sim import build_towns, reset_world  # noqa: E402
+
+from . import config_flags  # noqa: E402
 
 
 def _checksum(tree) -> jax.Array:
@@ -145,8 +149,9 @@ def time_fn(fn, scenes, conds, steps: int, repeats: int) -> tuple[float, dict]:
   return per_frame, stats
 
 
-def make_batch(preset: str, world_preset: str, batch: int, seed: int = 0):
-  world_config = get_world_config(world_preset)
+def make_batch(config, batch: int, seed: int = 0):
+  """Sensors of `config` and `batch` fresh scenes of its world: (sensors, ground, scenes, conditions, (towns, worlds, world))."""
+  world_config = config.world
   towns = build_towns(world_config)
   keys = jax.random.split(jax.random.PRNGKey(seed), batch)
   choices = jnp.arange(world_config.num_towns, dtype=jnp.int32)
@@ -155,7 +160,7 @@ def make_batch(preset: str, world_preset: str, batch: int, seed: int = 0):
   scenes = jax.jit(jax.vmap(lambda w: scene_from_world(w, towns, world_config)))(worlds)
   index = jax.random.randint(jax.random.PRNGKey(seed + 1), (batch,), 0, conditions_lib.NUM_CONDITIONS)
   conds = jax.vmap(conditions_lib.select_conditions)(index)
-  sensors = SensorConfig(get_config(preset))
+  sensors = SensorConfig(config)
   return sensors, ground_map(towns, world_config), scenes, conds, (towns, worlds, world_config)
 
 
@@ -182,7 +187,9 @@ def bench_adapter(towns, worlds, world_config, steps: int, repeats: int) -> floa
 
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--preset", default="cpu")
+  config_flags.add_config(parser, "cpu")
+  config_flags.add_world(parser, None)
+  config_flags.add_set(parser, "camera.height=32", "overrides of every config")
   parser.add_argument("--batch", type=int, nargs="+", default=[1, 16, 64])
   parser.add_argument("--frames", type=int, default=256, help="frames per measurement (steps = frames / batch)")
   parser.add_argument("--repeats", type=int, default=5)
@@ -193,9 +200,12 @@ def main(argv=None) -> None:
   print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {len(jax.devices())} device(s), {os.cpu_count()} cores, "
         f"load average {os.getloadavg()[0]:.1f}")
 
-  runs = [(args.preset, b) for b in args.batch] + [("paper", b) for b in (args.paper_batch or [])]
-  for preset, batch in runs:
-    sensors, ground, scenes, conds, _ = make_batch(preset, preset, batch)
+  config = get_config(args.config, overrides=args.set, world=args.world)
+  paper = get_config("paper", overrides=args.set, world=args.world) if args.paper_batch else None
+  runs = [(config, b) for b in args.batch] + [(paper, b) for b in (args.paper_batch or [])]
+  for run_config, batch in runs:
+    preset = run_config.name
+    sensors, ground, scenes, conds, _ = make_batch(run_config, batch)
     steps = max(args.frames // batch, 2)
     per_frame, stats = time_fn(make_parts(sensors, ground)["full frame"], scenes, conds, steps, args.repeats)
     cam = sensors.config.camera
@@ -206,9 +216,9 @@ def main(argv=None) -> None:
 
   if args.parts:
     batch = max(args.batch)
-    sensors, ground, scenes, conds, (towns, worlds, world_config) = make_batch(args.preset, args.preset, batch)
+    sensors, ground, scenes, conds, (towns, worlds, world_config) = make_batch(config, batch)
     steps = max(args.frames // batch, 2)
-    print(f"[{args.preset}] breakdown at batch {batch} (ms per frame):")
+    print(f"[{config.name}] breakdown at batch {batch} (ms per frame):")
     print(f"  {'adapter (scene_from_world)':34s} {bench_adapter(towns, worlds, world_config, steps, args.repeats) * 1e3:.3f}")
     for name, fn in make_parts(sensors, ground).items():
       per_frame, stats = time_fn(fn, scenes, conds, steps, args.repeats)

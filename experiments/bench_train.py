@@ -2,11 +2,12 @@
 
     python -m experiments.bench_train                  # cpu_2026a and cpu side by side, both stages
     python -m experiments.bench_train --configs cpu --stages imitation --repeats 5
+    python -m experiments.bench_train --configs cpu --world tiny --set rollout.num_envs=8
 
 For each stage it compiles, once, the same jitted shard_map programs that
 `experiments.pretrain` / `experiments.train` run for an iteration (rollout of
-rollout.num_envs x rollout.frames_per_iteration frames in the driving world
-and replay write, then rollout.updates_per_iteration times a sampled batch
+rollout.num_envs x rollout.frames_per_iteration frames in the config's world,
+or `--world`'s, and replay write, then rollout.updates_per_iteration times a sampled batch
 and an update) and, separately, the rollout alone and the update alone on
 the same devices. It prints medians of `--repeats` timed calls:
 
@@ -37,7 +38,7 @@ from mfjax.train import create_train_state, data_mesh, make_optimizer, make_upda
 from mfjax.train.driving import DrivingWorld
 from mfjax.train.rollout import make_rollout
 
-from . import benchmarking
+from . import benchmarking, config_flags
 
 
 def bench_stage(config, stage: str, repeats: int, peak: float, devices=None) -> dict:
@@ -90,13 +91,14 @@ def bench_stage(config, stage: str, repeats: int, peak: float, devices=None) -> 
 
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--configs", default="cpu_2026a,cpu", help="comma-separated presets; ratios are to the first")
+  config_flags.add_configs(parser, "cpu_2026a,cpu", "; ratios are to the first")
+  config_flags.add_world(parser, None, " of every config")
   parser.add_argument("--stages", default="pretrain,imitation")
   parser.add_argument("--repeats", type=int, default=5)
   parser.add_argument("--devices", type=int)
-  parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="overrides for every preset")
+  config_flags.add_set(parser, "rollout.num_envs=8", "overrides of every config")
   args = parser.parse_args(argv)
-  configs = [get_config(name, overrides=args.set) for name in args.configs.split(",")]
+  configs = [get_config(name, overrides=args.set, world=args.world) for name in args.configs.split(",")]
   stages = args.stages.split(",")
   peak_before = benchmarking.matmul_peak_flops()
   rows = [bench_stage(config, stage, args.repeats, peak_before, args.devices) for config in configs for stage in stages]

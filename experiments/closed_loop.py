@@ -5,6 +5,12 @@
     python -m experiments.closed_loop --checkpoint RUN --agent model --suite longset6 \
         --mask_ratios 0,0.25,0.5,0.75 --repeats 3 --gif_routes 0,1
     python -m experiments.closed_loop --checkpoint RUN --agent model --damage camera_drop,lidar_drop,token
+    python -m experiments.closed_loop --world tiny --set world.traffic.num_vehicles=2 controller.turn_kp=1.0
+
+--world picks the world preset the suite's routes are driven in (the held-out
+towns; default cpu); --set changes its fields (`world.*`) and the PID that
+drives the model's waypoints (`controller.*`, default: the model's own
+config.controller). The network's fields come from the checkpoint.
 
 --damage picks what a mask ratio r hides from the model (mfjax.sensors.damage):
   patch         r of the camera and of the LiDAR BEV patches blanked (and the LiDAR points in them); the default
@@ -25,6 +31,8 @@ from __future__ import annotations
 import argparse
 import os
 import time
+
+from . import config_flags
 
 
 def _floats(text: str) -> list[float]:
@@ -74,7 +82,9 @@ def main(argv=None) -> dict:
   parser.add_argument("--agent", choices=("expert", "model"), default=None,
                       help="only this agent (default: the expert, plus the model when --checkpoint is given)")
   parser.add_argument("--suite", choices=sorted(SUITES), default="smoke")
-  parser.add_argument("--world", choices=("cpu", "paper", "tiny"), default="cpu")
+  config_flags.add_world(parser, "cpu", " the routes are driven in")
+  config_flags.add_set(parser, "world.traffic.num_vehicles=8 controller.turn_kp=1.0",
+                       "overrides of the world and of the model's controller")
   parser.add_argument("--mask_ratios", type=_mask_ratios, default=[0.0], help="model sensor-damage ratios, e.g. 0,0.25,0.5,0.75")
   parser.add_argument("--damage", type=_damage_modes, default=["patch"],
                       help="model damage modes, comma-separated (see above; default patch)")
@@ -84,10 +94,12 @@ def main(argv=None) -> dict:
   parser.add_argument("--quiet", action="store_true")
   args = parser.parse_args(argv)
 
+  from mfjax.checkpoints import EMBEDDED_MODEL, load_model
+  from mfjax.configs import Config, evaluation_config
   from mfjax.eval import ExpertAgent, get_suite, model_agent
   from mfjax.eval.report import run_closed_loop
 
-  from mfjax.checkpoints import EMBEDDED_MODEL, load_model
+  world = evaluation_config(Config(), args.world, args.set).world  # a bad override fails before any model loads
 
   checkpoint = args.checkpoint
   if checkpoint is None and os.path.exists(os.path.join(EMBEDDED_MODEL, "params.msgpack")):
@@ -99,6 +111,7 @@ def main(argv=None) -> dict:
     if not checkpoint:
       parser.error("--agent model needs --checkpoint RUN_DIR")
     config, params, label = load_model(checkpoint, args.step)
+    config = evaluation_config(config, args.world, args.set)
     for damage in args.damage:
       name = "model-" + label.replace("@", "-") + ("" if damage == "patch" else "-" + damage)
       try:
@@ -108,7 +121,7 @@ def main(argv=None) -> dict:
         parser.error(f"--damage {damage}: {error}")
       agents.append(agent)
   out_dir = args.out_dir or os.path.join("runs", "closed_loop", f"{args.suite}_{time.strftime('%Y%m%d_%H%M%S')}")
-  out = run_closed_loop(agents, get_suite(args.suite), args.world, args.mask_ratios, args.repeats, out_dir,
+  out = run_closed_loop(agents, get_suite(args.suite), world, args.mask_ratios, args.repeats, out_dir,
                         args.gif_routes, verbose=not args.quiet)
   print(out["table"])
   print(f"wrote {out_dir}/results.json, results.md" + (f" and {len(out['gifs'])} GIFs" if out["gifs"] else ""))

@@ -2,6 +2,7 @@
 
     python -m experiments.evaluate_expert --world paper --routes 6 --seed 0
     python -m experiments.evaluate_expert --world cpu --routes 2
+    python -m experiments.evaluate_expert --world cpu --set world.traffic.num_vehicles=16
 
 Drives `mfjax.eval.ExpertAgent` with `mfjax.eval.evaluate` on the suite of
 the `--routes` longest routes of every evaluation town (`expert_suite`:
@@ -22,7 +23,10 @@ import argparse
 
 import numpy as np
 
+from mfjax.configs import Config, evaluation_config
 from mfjax.eval import ExpertAgent, Suite, evaluate
+
+from . import config_flags
 
 COLLISIONS = ("collisions_pedestrian", "collisions_vehicle", "collisions_layout")
 
@@ -52,12 +56,14 @@ def summarise(result: dict) -> dict:
 
 def main(argv=None) -> dict:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--world", choices=("cpu", "paper", "tiny"), default="paper")
+  config_flags.add_world(parser, "paper")
+  config_flags.add_set(parser, "world.traffic.num_vehicles=16", "overrides of the world")
   parser.add_argument("--routes", type=int, default=6, help="longest routes per held-out town")
   parser.add_argument("--seed", type=int, default=0, help="scenario keys (traffic and light phases)")
   parser.add_argument("--quiet", action="store_true")
   args = parser.parse_args(argv)
-  result = evaluate(ExpertAgent(), expert_suite(args.routes, args.seed), world=args.world, verbose=not args.quiet)
+  world = evaluation_config(Config(), args.world, args.set, sections=("world",)).world
+  result = evaluate(ExpertAgent(), expert_suite(args.routes, args.seed), world=world, verbose=not args.quiet)
   for r in result["routes"]:
     n = r["infractions"]
     print(f"town {r['town']} route {r['route']}: {r['length_m']:.0f} m  RC {r['rc']:.1f}%  coll v/p/s "

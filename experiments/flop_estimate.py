@@ -1,7 +1,8 @@
 """Hand count of forward FLOPs per sample, part by part, from a preset's shapes (no JAX, no compile).
 
     python -m experiments.flop_estimate                    # cpu_2026a, cpu, tiny
-    python -m experiments.flop_estimate --presets paper
+    python -m experiments.flop_estimate --configs paper
+    python -m experiments.flop_estimate --configs cpu --set model.token_dim=128
 
 Counts 2 x multiply-adds of every convolution (the dense block-diagonal form
 of the grouped ones), Dense layer and attention product of the MaskFuser
@@ -15,6 +16,8 @@ from __future__ import annotations
 import argparse
 
 from mfjax.configs import get_config
+
+from . import config_flags
 
 
 def dense(n: int, i: int, o: int) -> int:
@@ -77,10 +80,11 @@ def estimate(c) -> dict[str, float]:
   return out
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--presets", default="cpu_2026a,cpu,tiny")
+  config_flags.add_configs(parser, "cpu_2026a,cpu,tiny")
+  config_flags.add_set(parser, "model.token_dim=128", "overrides of every config")
   args = parser.parse_args(argv)
-  for name in args.presets.split(","):
-    parts = estimate(get_config(name))
+  for name in args.configs.split(","):
+    parts = estimate(get_config(name, overrides=args.set))
     total = sum(parts.values())
     print(f"{name}: {total / 1e9:.3f} GFLOP per sample forward; " + ", ".join(f"{k} {v / 1e6:.0f} M" for k, v in parts.items()))
 

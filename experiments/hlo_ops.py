@@ -29,6 +29,8 @@ from mfjax.models import build_model
 from mfjax.synthetic import random_batch
 from mfjax.train import create_train_state, make_optimizer, make_update_fn
 
+from . import config_flags
+
 _OP_NAME = re.compile(r'op_name="([^"]*)"')
 _TRANSFORMS = ("jvp", "transpose", "jit(", "vmap", "checkpoint", "remat", "pjit")
 
@@ -61,12 +63,12 @@ def count_ops(config, stage: str, batch: int) -> tuple[int, collections.Counter]
 
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--config", default="tiny", help="preset")
+  config_flags.add_config(parser, "tiny")
   parser.add_argument("--variant", default="maskfuser")
   parser.add_argument("--batch", type=int, default=4)
   parser.add_argument("--stages", default="pretrain,imitation")
   parser.add_argument("--top", type=int, default=12, help="parts listed per stage")
-  parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="config overrides")
+  config_flags.add_set(parser, "model.vit_layers=2")
   args = parser.parse_args(argv)
   config = get_config(args.config, args.variant, args.set)
   for stage in args.stages.split(","):

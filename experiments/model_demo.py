@@ -40,6 +40,8 @@ from mfjax.train.optimizer import make_optimizer
 from mfjax.train.state import config_initialiser, example_inputs
 from mfjax.viz import plot_masking, plot_mbt_geometry
 
+from . import config_flags
+
 
 def run_model_demo(config: Config, steps: int = 30, batch_size: int = 4, mask_ratio: float = 0.75,
                    out_dir: str = "outputs/model_demo", seed: int = 0, log=print) -> dict:
@@ -113,9 +115,9 @@ def run_model_demo(config: Config, steps: int = 30, batch_size: int = 4, mask_ra
 
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--config", default="cpu", help="preset: paper, cpu or tiny (default cpu)")
+  config_flags.add_config(parser, "cpu")
   parser.add_argument("--variant", default="maskfuser", choices=sorted(VARIANTS), help="ablation variant")
-  parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="dotted config overrides")
+  config_flags.add_set(parser, "model.early_fusion=plain")
   parser.add_argument("--steps", type=int, default=30, help="pretraining steps on one synthetic batch")
   parser.add_argument("--batch_size", type=int, default=4)
   parser.add_argument("--out_dir", default="outputs/model_demo")

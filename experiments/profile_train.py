@@ -35,7 +35,7 @@ from mfjax.models import build_model
 from mfjax.synthetic import random_batch
 from mfjax.train import create_train_state, data_mesh, make_optimizer, make_update_fn, parallel_update, replicate
 
-from . import benchmarking
+from . import benchmarking, config_flags
 
 # First module below the network in an op_name -> part of the network.
 MODULE_PARTS = {
@@ -140,11 +140,11 @@ def profile(config_name: str, batch: int, stage: str, repeats: int, overrides, k
 
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--configs", default="cpu", help="comma-separated presets")
+  config_flags.add_configs(parser, "cpu")
   parser.add_argument("--batch", default="16", help="comma-separated batch sizes")
   parser.add_argument("--stages", default="pretrain,imitation")
   parser.add_argument("--repeats", type=int, default=3)
-  parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="overrides for every preset")
+  config_flags.add_set(parser, "model.vit_layers=2", "overrides of every config")
   parser.add_argument("--keep_trace", default="", help="keep each trace and compiled HLO under this directory")
   args = parser.parse_args(argv)
   peak = benchmarking.matmul_peak_flops()

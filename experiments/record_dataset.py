@@ -1,11 +1,13 @@
 """Records driving-world frames to disk shards, for training from a fixed dataset (`--dataset DIR`).
 
     python -m experiments.record_dataset --config cpu --frames 4096 --out data/cpu_expert
+    python -m experiments.record_dataset --config cpu --world tiny --set world.traffic.num_vehicles=4 --out data/sparse
     python -m experiments.train --config cpu --dataset data/cpu_expert
 
 The behaviour is the config's rollout policy (the expert, with
 `rollout.action_noise` if set; DAgger needs a learner and is not used here):
-`rollout.num_envs` envs in the training towns, a frame every
+`rollout.num_envs` envs in the training towns of the config's world
+(`--world` swaps in another world preset), a frame every
 `rollout.action_repeat` sim steps, weather and daylight drawn per episode.
 Each shard holds `--shard_frames` frames (mfjax.train.dataset). An existing
 shard is never overwritten.
@@ -20,11 +22,13 @@ import time
 import jax
 import numpy as np
 
-from mfjax.configs import PRESETS, get_config
+from mfjax.configs import get_config
 from mfjax.train.dataset import write_shard
 from mfjax.train.driving import DrivingWorld
 from mfjax.train.parallel import data_mesh
 from mfjax.train.rollout import make_rollout
+
+from . import config_flags
 
 
 def record(config, frames: int, shard_frames: int, out: str, seed: int = 0) -> list[str]:
@@ -52,14 +56,15 @@ def record(config, frames: int, shard_frames: int, out: str, seed: int = 0) -> l
 
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--config", default="cpu", choices=sorted(PRESETS))
-  parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="dotted config overrides")
+  config_flags.add_config(parser, "cpu")
+  config_flags.add_world(parser, None, " the frames are recorded in")
+  config_flags.add_set(parser)
   parser.add_argument("--frames", type=int, default=4096)
   parser.add_argument("--shard_frames", type=int, default=512)
   parser.add_argument("--out", required=True, help="dataset directory (created; never overwritten)")
   parser.add_argument("--seed", type=int, default=0)
   args = parser.parse_args(argv)
-  config = get_config(args.config, overrides=args.set)
+  config = get_config(args.config, overrides=args.set, world=args.world)
   if args.frames <= 0 or args.shard_frames <= 0:
     parser.error("--frames and --shard_frames must be > 0")
   paths = record(config, args.frames, args.shard_frames, args.out, args.seed)

@@ -1,13 +1,16 @@
 """Writes PNGs of every sensor side by side: camera, depth, semantics, LiDAR BEV and BEV labels.
 
-    nice -n 10 python experiments/render_sensors.py --out /tmp/sensors           # a few states x weathers
-    nice -n 10 python experiments/render_sensors.py --sample docs/sensors_sample.png
+    nice -n 10 python -m experiments.render_sensors --out /tmp/sensors           # a few states x weathers
+    nice -n 10 python -m experiments.render_sensors --sample docs/sensors_sample.png
+    nice -n 10 python -m experiments.render_sensors --config paper --world cpu --set camera.camera_fov_deg=70.0
 
 Each row of a figure is one (state, weather/daylight): the camera image, its
 depth (log scale) and semantic labels (paper colours), the LiDAR BEV
 histogram (below / above the split as red / green, brightened and, on
 big grids, thickened for display), and the BEV map with the CenterNet heatmap on top. States are reset envs
-of the sim, stepped with the expert for a few seconds.
+of the sim, stepped with the expert for a few seconds. `--config` sets the
+sensors (camera and LiDAR sizes), `--world` the world preset the states come
+from (default tiny, whatever the config's own world), `--set` any field.
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ from mfjax.sensors import conditions as conditions_lib  # noqa: E402
 from mfjax.sensors.from_world import ground_map, scene_from_world  # noqa: E402
 from mfjax.sensors.observe import SensorConfig, render_frame  # noqa: E402
 from mfjax.sim import DrivingEnv  # noqa: E402
+
+from . import config_flags  # noqa: E402
 
 # The paper's legend colours (RGB / 255): none, vehicle, road, red light, pedestrian, road line, sidewalk.
 SEMANTIC_COLOURS = np.array([[0, 0, 0], [0, 0, 255], [128, 64, 128], [255, 0, 0], [0, 255, 0], [157, 234, 50],
@@ -89,17 +94,18 @@ def render_figure(path: str, rows, config, dpi: int = 100) -> None:
 
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--preset", default="cpu", help="model preset (camera / LiDAR sizes)")
-  parser.add_argument("--world", default="tiny", help="world preset")
+  config_flags.add_config(parser, "cpu", " (camera / LiDAR sizes)")
+  config_flags.add_world(parser, "tiny", " the states come from")
+  config_flags.add_set(parser, "world.traffic.num_vehicles=2 lidar.bev_size=64")
   parser.add_argument("--out", default="/tmp/mfjax_sensors")
   parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
   parser.add_argument("--seconds", type=float, default=3.0, help="expert driving before each snapshot")
   parser.add_argument("--sample", default=None, help="write one small sample figure to this path instead")
   args = parser.parse_args(argv)
 
-  config = get_config(args.preset)
+  config = get_config(args.config, overrides=args.set, world=args.world)
   sensors = SensorConfig(config)
-  env = DrivingEnv(args.world, split="all", compute_expert=True)
+  env = DrivingEnv(config.world, split="all", compute_expert=True)
   ground = ground_map(env.towns, env.config)
   render = jax.jit(lambda world, cond, rng: render_frame(scene_from_world(world, env.towns, env.config), ground, cond,
                                                           rng, sensors))

@@ -4,7 +4,12 @@
     python -m experiments.pretrain --config tiny --out_dir runs/tiny_pretrain
     python -m experiments.train --init_from runs/cpu_maskfuser_pretrain
     python -m experiments.train --variant transfuser --set train.augment_mask_ratio=0.5
+    python -m experiments.pretrain --config tiny --world cpu --set world.traffic.num_vehicles=16 controller.turn_kp=1.0
     python -m experiments.train --dataset data/cpu_expert   # offline shards (experiments.record_dataset)
+
+`--config` is the preset, `--world` swaps in another world preset (default:
+the preset's own) and `--set` overrides any field of the config tree, the
+world (`world.*`) and the DAgger learner's PID (`controller.*`) included.
 
 A run directory (`--out_dir`, default runs/<config>_<variant>_<stage>) gets
 config.json, checkpoints/, metrics.jsonl and loss_curves.png. An existing
@@ -25,8 +30,10 @@ from collections.abc import Callable
 from typing import Optional, Sequence
 
 from mfjax import errors
-from mfjax.configs import PRESETS, VARIANTS, get_config
+from mfjax.configs import VARIANTS, get_config
 from mfjax.train.step import Stage
+
+from . import config_flags
 
 STAGE_TEXT = {
     "pretrain": "Stage 1: masked cross-modal (MAE) pretraining: mask train.pretrain_mask_ratio of the tokens, "
@@ -46,10 +53,10 @@ def _positive_int(text: str) -> int:
 def build_parser(stage: Stage, prog: Optional[str] = None) -> argparse.ArgumentParser:
   parser = argparse.ArgumentParser(prog=prog, description=STAGE_TEXT[stage] + "\n\n" + __doc__.split("\n\n", 1)[1],
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--config", default="cpu", choices=sorted(PRESETS), help="preset (default cpu)")
+  config_flags.add_config(parser, "cpu")
   parser.add_argument("--variant", default="maskfuser", choices=sorted(VARIANTS), help="ablation variant")
-  parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
-                      help="dotted config overrides, e.g. train.batch_size=8 rollout.num_envs=8")
+  config_flags.add_world(parser, None, " the rollouts drive in")
+  config_flags.add_set(parser, "train.batch_size=8 rollout.num_envs=8 world.traffic.num_vehicles=16")
   parser.add_argument("--steps", type=int, help="gradient steps (shortcut for --set train.steps=N)")
   parser.add_argument("--out_dir", help="run directory (default runs/<config>_<variant>_<stage>)")
   parser.add_argument("--resume", action="store_true", help="continue the run in --out_dir from its latest checkpoint")
@@ -69,7 +76,7 @@ def main(stage: Stage, argv: Optional[Sequence[str]] = None, prog: Optional[str]
   args = build_parser(stage, prog).parse_args(argv)
   maybe_initialize_distributed()
   overrides = list(args.set) + ([f"train.steps={args.steps}"] if args.steps is not None else [])
-  config = get_config(args.config, args.variant, overrides)  # ConfigError names a bad field before anything is written
+  config = get_config(args.config, args.variant, overrides, world=args.world)  # ConfigError names a bad field before anything is written
   out_dir = args.out_dir or os.path.join("runs", f"{args.config}_{args.variant}_{stage}")
   state, picture = train_stage(config, stage, out_dir, resume=args.resume, init_from=getattr(args, "init_from", None),
                                dataset=args.dataset, num_devices=args.devices, progress=not args.no_progress)
@@ -82,9 +89,7 @@ def one_line_errors(command: Callable[[], object], prog: str) -> int:
 
   See `mfjax.errors.one_line_errors`; other exceptions (bugs) keep their traceback.
   """
-  from mfjax.train.dataset import DatasetError
-  from mfjax.train.run_lock import RunLockedError
-  from mfjax.train.stops import NonFiniteError, TrainingInterrupted
+  from mfjax.exceptions import DatasetError, NonFiniteError, RunLockedError, TrainingInterrupted
 
   return errors.one_line_errors(command, prog, expected=(DatasetError, RunLockedError, NonFiniteError, TrainingInterrupted),
                                 stopped=(TrainingInterrupted,))

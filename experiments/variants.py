@@ -2,6 +2,7 @@
 
     python -m experiments.variants                     # paper preset, every variant
     python -m experiments.variants --config cpu --variants transfuser maskfuser
+    python -m experiments.variants --config cpu --set model.vit_layers=4
 
 Use a variant with `get_config(preset, variant)` or `--variant NAME` on
 `experiments.train`, `experiments.pretrain`, `experiments.model_demo` and the
@@ -15,7 +16,9 @@ from __future__ import annotations
 
 import argparse
 
-from mfjax.configs import PRESETS, VARIANTS
+from mfjax.configs import VARIANTS
+
+from . import config_flags
 
 
 def format_table(rows: list[dict]) -> str:
@@ -30,13 +33,14 @@ def format_table(rows: list[dict]) -> str:
 
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--config", default="paper", choices=sorted(PRESETS), help="preset (default paper)")
+  config_flags.add_config(parser, "paper")
   parser.add_argument("--variants", nargs="*", choices=sorted(VARIANTS), help="variants to list (default all)")
+  config_flags.add_set(parser, "model.vit_layers=4", "overrides of every variant")
   args = parser.parse_args(argv)
   from mfjax.models import variant_table
 
   print(f"preset {args.config}")
-  print(format_table(variant_table(args.config, args.variants or None)))
+  print(format_table(variant_table(args.config, args.variants or None, args.set)))
 
 
 if __name__ == "__main__":

@@ -98,6 +98,25 @@ def test_help(module, help_outputs):
   assert help_outputs[module]["code"] == 0 and "usage" in help_outputs[module]["stdout"], help_outputs[module]
 
 
+def test_the_config_flags_mean_the_same_in_every_entry_point(help_outputs):
+  """No `--preset`: `--config` is a Config preset, `--world` a world preset (with the same choices) everywhere."""
+  import pathlib
+  import re
+
+  for module, out in help_outputs.items():
+    text = out["stdout"]
+    assert not re.search(r"--presets?\b", text), module
+    if "--world" in text:
+      assert "--world {cpu,paper,tiny}" in text, module
+    if "--config " in text or "--config {" in text:
+      assert "--config {cpu,cpu_2026a,paper,tiny}" in text, module
+  root = pathlib.Path(__file__).resolve().parents[2]
+  for path in (root / "experiments").glob("*.py"):
+    assert not re.search(r"""["']--presets?["']""", path.read_text()), path.name
+  building = [m for m, out in help_outputs.items() if "--config" in out["stdout"] or "--world" in out["stdout"]]
+  assert len(building) >= 18 and all("--set" in help_outputs[m]["stdout"] for m in building), building
+
+
 def test_the_compile_report_sums_its_rows_and_refuses_a_broken_line(tmp_path):
   from experiments.suite_report import format_report, read_report
 

@@ -1,0 +1,41 @@
+"""The config flags every entry point shares, so that each means the same thing in every command.
+
+  --config NAME         a `Config` preset (`mfjax.configs.PRESETS`: paper, cpu, cpu_2026a, tiny)
+  --configs A,B         several `Config` presets (benchmarks that compare them)
+  --world NAME          a world preset (`mfjax.configs.WORLD_PRESETS`: paper, cpu, tiny) replacing the config's
+                        `world` section
+  --set FIELD=VALUE ... dotted overrides of any config field, the world and controller included
+                        (`world.traffic.num_vehicles=8`, `controller.turn_kp=1.0`); commands that load a
+                        trained model accept only `world.*` and `controller.*`
+
+No command defines `--preset`: a world preset is `--world`, a config preset `--config`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Optional
+
+
+def add_config(parser: argparse.ArgumentParser, default: str, what: str = "") -> None:
+  from mfjax.configs import PRESETS
+
+  parser.add_argument("--config", default=default, choices=sorted(PRESETS),
+                      help=f"config preset{what} (default {default})")
+
+
+def add_configs(parser: argparse.ArgumentParser, default: str, what: str = "") -> None:
+  parser.add_argument("--configs", default=default, help=f"comma-separated config presets{what} (default {default})")
+
+
+def add_world(parser: argparse.ArgumentParser, default: Optional[str], what: str = "") -> None:
+  from mfjax.configs import WORLD_PRESETS
+
+  text = "the config's own world" if default is None else default
+  parser.add_argument("--world", default=default, choices=sorted(WORLD_PRESETS),
+                      help=f"world preset{what} (default {text})")
+
+
+def add_set(parser: argparse.ArgumentParser, example: str = "world.traffic.num_vehicles=8",
+            what: str = "dotted config overrides") -> None:
+  parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help=f"{what}, e.g. {example}")
