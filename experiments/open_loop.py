@@ -26,6 +26,7 @@ import time
 
 from mfjax.integrity import write_new_json
 
+from . import config_flags
 from .closed_loop import _damage_modes, _mask_ratios, _positive  # the same argument checks as the closed loop
 
 
@@ -55,7 +56,8 @@ def main(argv=None) -> dict:
                            "mfjax/assets/cpu_imitation)")
   parser.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
   parser.add_argument("--suite", choices=sorted(SUITES), default="longset6")
-  parser.add_argument("--world", choices=("cpu", "paper", "tiny"), default="cpu")
+  config_flags.add_world(parser, "cpu", " the routes are driven in")
+  config_flags.add_set(parser, "world.traffic.num_vehicles=8", "overrides of the world the frames are rendered in")
   parser.add_argument("--frames", type=_positive, default=256, help="frames in the held-out set (default 256)")
   parser.add_argument("--mask_ratios", type=_mask_ratios, default=[0.0, 0.25, 0.5, 0.75])
   parser.add_argument("--damage", type=_damage_modes, default=["patch"],
@@ -77,7 +79,10 @@ def main(argv=None) -> dict:
   from mfjax.eval.open_loop import build_frame_set, open_loop_metrics
   from mfjax.eval.suites import get_suite
 
+  from mfjax.configs import evaluation_config
+
   config, params, label = load_model(args.checkpoint or EMBEDDED_MODEL, args.step)
+  world = evaluation_config(config, args.world, args.set, sections=("world",)).world
   for damage in args.damage:
     try:
       ModelAgent(config=config, damage=damage).check_ratios(args.mask_ratios)  # refuses 'token' without tokens
@@ -85,7 +90,7 @@ def main(argv=None) -> dict:
       parser.error(f"--damage {damage}: {error}")
   suite = get_suite(args.suite)
   start = time.perf_counter()
-  frames = build_frame_set(suite, args.world, config, args.frames, seed=args.seed, cache=args.cache,
+  frames = build_frame_set(suite, world, config, args.frames, seed=args.seed, cache=args.cache,
                            verbose=not args.quiet)
   frames_s = time.perf_counter() - start
   results = {}
@@ -94,7 +99,7 @@ def main(argv=None) -> dict:
                                         batch=args.batch)
     if not args.quiet:
       print(f"  {damage}: {results[damage]['timing']['eval_s']:.0f} s", flush=True)
-  record = {"model": label, "config": config.name, "suite": suite.tag, "world": args.world, "frames": frames.num_frames,
+  record = {"model": label, "config": config.name, "suite": suite.tag, "world": world.name, "frames": frames.num_frames,
             "frame_set_s": frames_s, "cache": args.cache, "results": results}
   try:
     write_new_json(out, record, indent=2)

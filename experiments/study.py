@@ -85,9 +85,8 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
   from mfjax.errors import one_line_errors
+  from mfjax.exceptions import NonFiniteError, RunLockedError, TrainingInterrupted
   from mfjax.study import CellRecordError
-  from mfjax.train.run_lock import RunLockedError
-  from mfjax.train.stops import NonFiniteError, TrainingInterrupted
 
   sys.exit(one_line_errors(main, "python -m experiments.study",
                            expected=(CellRecordError, RunLockedError, NonFiniteError, TrainingInterrupted),

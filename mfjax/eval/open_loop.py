@@ -88,7 +88,7 @@ from mfjax.eval.suites import Suite
 from mfjax.integrity import IntegrityError, sha256_file, write_json_atomic
 from mfjax.sensors.observe import LABEL_PREFIX, SensorConfig, make_sensor_fn, to_model_batch
 from mfjax.sensors.scene import SEMANTIC_NAMES
-from mfjax.sim.config import WorldConfig
+from mfjax.configs.world import WorldConfig
 from mfjax.types import Labels, Predictions, SensorInput
 
 __all__ = ["BEV_CLASS_NAMES", "FrameSetMismatch", "OpenLoopFrames", "build_frame_set", "confusion_counts",

@@ -31,6 +31,7 @@ from collections.abc import Callable
 from importlib import metadata
 from typing import Optional
 
+from mfjax.exceptions import CellRecordError
 from mfjax.integrity import write_new_json
 from mfjax.study.spec import Cell, Study
 
@@ -40,10 +41,6 @@ RESULTS_ROOT = "results"
 CURVE_POINTS = 200  # training-curve rows kept per stage in a record
 ROUTE_FIELDS = ("suite", "index", "town", "route", "mask_ratio", "repeat", "ds", "rc", "penalty", "status",
                 "end_time_s", "length_m", "infractions")
-
-
-class CellRecordError(ValueError):
-  """A cell's result file exists but cannot be used; the message names it."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -48,13 +48,10 @@ import tomllib
 from typing import Optional
 
 from mfjax.configs import ConfigError, VARIANTS
+from mfjax.exceptions import StudyError
 
 EXPERT = "expert"
 STUDIES_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "studies")
-
-
-class StudyError(ConfigError):
-  """A study file that cannot be run as written; the message names the file and field."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -206,7 +203,7 @@ def validate(study: Study, where: str) -> None:
   from mfjax.configs import PRESETS, get_config
   from mfjax.eval.suites import SUITES
   from mfjax.sensors.damage import DAMAGE_MODES
-  from mfjax.sim import WORLD_PRESETS
+  from mfjax.configs import WORLD_PRESETS
 
   def check(ok, message):
     if not ok:

@@ -11,7 +11,7 @@ from mfjax.configs import get_config
 from mfjax.eval import stats
 from mfjax.study import CellRecordError, Hooks, build_report, parse_study, read_record, record_path, run_cell
 from mfjax.integrity import write_new_json
-from mfjax.train.run_lock import RunLockedError
+from mfjax.exceptions import RunLockedError
 
 ROUTES = 4
 
