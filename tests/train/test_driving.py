@@ -44,7 +44,8 @@ def test_pretrain_then_train_through_the_entry_points(tmp_path):
   assert all(np.isfinite(r["total"]) and r["samples_per_s"] > 0 and r["frames_per_s"] > 0 for r in rows)
   assert sorted(os.listdir(os.path.join(pre, "checkpoints"))) == ["2", "4"]
   assert os.path.getsize(os.path.join(pre, "loss_curves.png")) > 5_000
-  assert json.load(open(os.path.join(pre, "config.json")))["rollout"]["world"] == "tiny"
+  saved = json.load(open(os.path.join(pre, "config.json")))
+  assert saved["world"]["name"] == "tiny" and "world" not in saved["rollout"]  # the world is a section of the tree
 
   # The tiny preset's 4 steps: the same programs as the in-loop resume test below, which reuses them.
   main("imitation", ["--config", "tiny", "--init_from", pre, "--out_dir", imi, "--no_progress"])
