@@ -102,6 +102,8 @@ class Cell:
 
 @dataclasses.dataclass(frozen=True)
 class Study:
+  """A study file, parsed (module docstring): the rows, one budget in updates, the seeds and the evaluation."""
+
   name: str
   rows: tuple[Row, ...]
   pretrain_steps: int
