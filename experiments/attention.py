@@ -22,8 +22,7 @@ from . import config_flags
 
 def main(argv=None) -> str:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--checkpoint", default=None, help="training run or exported model (default: the embedded cpu model)")
-  parser.add_argument("--step", type=int, default=None)
+  config_flags.add_checkpoint(parser)
   parser.add_argument("--suite", default="smoke")
   config_flags.add_world(parser, "cpu", " of the route")
   config_flags.add_set(parser, "world.traffic.num_vehicles=8", "overrides of the world")

@@ -75,10 +75,7 @@ def main(argv=None) -> dict:
   from mfjax.eval.suites import SUITES
 
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--checkpoint", default=None,
-                      help="training run directory or exported model (default: the embedded cpu-preset model, "
-                           "mfjax/assets/cpu_imitation, when it is installed)")
-  parser.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
+  config_flags.add_checkpoint(parser)
   parser.add_argument("--agent", choices=("expert", "model"), default=None,
                       help="only this agent (default: the expert, plus the model when --checkpoint is given)")
   parser.add_argument("--suite", choices=sorted(SUITES), default="smoke")

@@ -4,6 +4,8 @@
   --configs A,B         several `Config` presets (benchmarks that compare them)
   --world NAME          a world preset (`mfjax.configs.WORLD_PRESETS`: paper, cpu, tiny) replacing the config's
                         `world` section
+  --checkpoint PATH     a training run directory or an exported model (default: the embedded cpu model);
+  --step N              with --checkpoint, its checkpoint step (default: the latest)
   --set FIELD=VALUE ... dotted overrides of any config field, the world and controller included
                         (`world.traffic.num_vehicles=8`, `controller.turn_kp=1.0`); commands that load a
                         trained model accept only `world.*` and `controller.*`
@@ -39,3 +41,11 @@ def add_world(parser: argparse.ArgumentParser, default: Optional[str], what: str
 def add_set(parser: argparse.ArgumentParser, example: str = "world.traffic.num_vehicles=8",
             what: str = "dotted config overrides") -> None:
   parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help=f"{what}, e.g. {example}")
+
+
+def add_checkpoint(parser: argparse.ArgumentParser, what: str = "") -> None:
+  """--checkpoint and --step: the trained model a command loads (`mfjax.checkpoints.load_model`)."""
+  parser.add_argument("--checkpoint", default=None,
+                      help=f"training run directory or exported model{what} (default: the embedded cpu-preset model, "
+                           "mfjax/assets/cpu_imitation)")
+  parser.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")

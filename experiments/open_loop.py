@@ -51,10 +51,7 @@ def main(argv=None) -> dict:
   from mfjax.eval.suites import SUITES
 
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--checkpoint", default=None,
-                      help="training run directory or exported model (default: the embedded cpu-preset model, "
-                           "mfjax/assets/cpu_imitation)")
-  parser.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
+  config_flags.add_checkpoint(parser)
   parser.add_argument("--suite", choices=sorted(SUITES), default="longset6")
   config_flags.add_world(parser, "cpu", " the routes are driven in")
   config_flags.add_set(parser, "world.traffic.num_vehicles=8", "overrides of the world the frames are rendered in")
