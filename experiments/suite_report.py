@@ -6,10 +6,13 @@
 `tests/conftest.py` appends one JSON line per test to the report: its wall
 time and what JAX measured while it ran (`trace_s`: Python tracing to jaxprs,
 `lower_s`: jaxpr to StableHLO, `compile_s` and `compiles`: XLA compiles,
-`cache_hits`: programs read back from the persistent cache). This prints the
-slowest tests with those columns, and the totals over the suite: what share
-of the tests' time is compiling, what share is running. Subprocess tests
-show their wall time only (their compiles happen in another process).
+`cache_hits`: programs read back from the persistent cache, `programs`: the
+name and seconds of each XLA compile of 0.5 s or more). This prints the
+slowest tests with those columns, the totals over the suite (what share of
+the tests' time is compiling, what share is running), and with `--programs N`
+the N program names whose compiles cost the most in all, with the test files
+that compiled them. Subprocess tests show their wall time only (their
+compiles happen in another process).
 """
 
 from __future__ import annotations
@@ -51,12 +54,34 @@ def format_report(rows: list[dict], top: int) -> str:
   return "\n".join(lines)
 
 
+def format_programs(rows: list[dict], top: int) -> str:
+  """The `top` program names by summed compile seconds: seconds, compiles, and the test files that compiled them."""
+  seconds: dict = {}
+  files: dict = {}
+  for r in rows:
+    for name, s in r.get("programs", []):
+      seconds[name] = seconds.get(name, 0.0) + s
+      by_file = files.setdefault(name, {})
+      test_file = r["test"].split("::")[0]
+      by_file[test_file] = by_file.get(test_file, 0) + 1
+  lines = [f"{'compile s':>9} {'compiles':>8}  program  (test file: compiles)"]
+  for name in sorted(seconds, key=lambda n: -seconds[n])[:top]:
+    where = ", ".join(f"{f}: {n}" for f, n in sorted(files[name].items(), key=lambda kv: -kv[1]))
+    lines.append(f"{seconds[name]:9.1f} {sum(files[name].values()):8d}  {name}  ({where})")
+  return "\n".join(lines)
+
+
 def main(argv=None):
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("report", help="the JSON-lines file that MFJAX_TEST_COMPILE_REPORT named")
   parser.add_argument("--top", type=int, default=25, help="how many of the slowest tests to list")
+  parser.add_argument("--programs", type=int, default=0, help="how many of the costliest compiled programs to list")
   args = parser.parse_args(argv)
-  print(format_report(read_report(args.report), args.top))
+  rows = read_report(args.report)
+  print(format_report(rows, args.top))
+  if args.programs:
+    print()
+    print(format_programs(rows, args.programs))
 
 
 if __name__ == "__main__":

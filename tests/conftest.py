@@ -109,7 +109,8 @@ def pytest_collection_modifyitems(config, items):
 
 # Where a test's time goes: with MFJAX_TEST_COMPILE_REPORT=FILE, each test appends one JSON line to FILE with its
 # wall time and JAX's own measurements while it ran (tracing, lowering to StableHLO, XLA compiles and their count,
-# persistent-cache hits). `python -m experiments.suite_report FILE` sums them up.
+# persistent-cache hits, and the name and seconds of each compile of 0.5 s or more, from JAX's dispatch log).
+# `python -m experiments.suite_report FILE` sums them up.
 _COMPILE_REPORT = os.environ.get("MFJAX_TEST_COMPILE_REPORT")
 _EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace_s", "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
            "/jax/core/compile/backend_compile_duration": "compile_s"}
@@ -117,6 +118,8 @@ _totals: dict = {}
 
 if _COMPILE_REPORT:
   import json
+  import logging
+  import re
   import time
 
   def _on_duration(event, seconds, **kwargs):
@@ -130,12 +133,27 @@ if _COMPILE_REPORT:
     if event == "/jax/compilation_cache/cache_hits":
       _totals["cache_hits"] = _totals.get("cache_hits", 0) + 1
 
+  _programs: list = []  # [name, seconds] of this test's compiles of 0.5 s or more
+
+  class _CompileLog(logging.Handler):
+    def emit(self, record):
+      m = re.match(r"Finished XLA compilation of (.*) in ([0-9.]+) sec", record.getMessage())
+      if m and float(m.group(2)) >= 0.5:
+        _programs.append([m.group(1), round(float(m.group(2)), 2)])
+
+  # JAX logs every compile at DEBUG here; kept from the root logger so pytest's capture does not format them all.
+  _dispatch_log = logging.getLogger("jax._src.dispatch")
+  _dispatch_log.setLevel(logging.DEBUG)
+  _dispatch_log.propagate = False
+  _dispatch_log.addHandler(_CompileLog())
+
   jax.monitoring.register_event_duration_secs_listener(_on_duration)
   jax.monitoring.register_event_listener(_on_event)
 
   @pytest.hookimpl(wrapper=True)
   def pytest_runtest_protocol(item, nextitem):
     _totals.clear()
+    _programs.clear()
     start = time.perf_counter()
     try:
       return (yield)
@@ -143,5 +161,6 @@ if _COMPILE_REPORT:
       row = {"test": item.nodeid, "wall_s": round(time.perf_counter() - start, 2),
              "worker": os.environ.get("PYTEST_XDIST_WORKER", "main")}
       row.update({k: round(v, 2) if isinstance(v, float) else v for k, v in _totals.items()})
+      row["programs"] = list(_programs)
       with open(_COMPILE_REPORT, "a") as f:
         f.write(json.dumps(row) + "\n")

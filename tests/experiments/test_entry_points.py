@@ -120,7 +120,7 @@ def test_the_config_flags_mean_the_same_in_every_entry_point(help_outputs):
 
 
 def test_the_compile_report_sums_its_rows_and_refuses_a_broken_line(tmp_path):
-  from experiments.suite_report import format_report, read_report
+  from experiments.suite_report import format_programs, format_report, read_report
 
   path = tmp_path / "report.jsonl"
   path.write_text('{"test": "a", "wall_s": 10.0, "compile_s": 6.0, "compiles": 2}\n'
@@ -129,6 +129,9 @@ def test_the_compile_report_sums_its_rows_and_refuses_a_broken_line(tmp_path):
   text = format_report(read_report(str(path)), top=1)
   assert text.splitlines()[1].endswith("  b") and len(text.splitlines()) == 2 + 1 + 5
   assert "2 tests, 40 s" in text and "compile_s: 20 s (50 %)" in text and "compiles: 5, persistent-cache hits: 1" in text
+  rows = [{"test": "t/x.py::a", "wall_s": 9.0, "programs": [["jit(step)", 4.0], ["jit(run)", 1.0]]},
+          {"test": "t/y.py::b", "wall_s": 9.0, "programs": [["jit(step)", 2.5]]}, {"test": "t/y.py::c", "wall_s": 1.0}]
+  assert format_programs(rows, top=1).splitlines()[1:] == ["      6.5        2  jit(step)  (t/x.py: 1, t/y.py: 1)"]
   path.write_text('{"test": "a", "wall_s": 1.0}\n{"test": \n')
   with pytest.raises(ValueError, match="report.jsonl:2 is not a JSON line"):
     read_report(str(path))
