@@ -11,7 +11,9 @@ A cell (row x seed) trains its stages (runs/study/<study>/<cell>/, out of
 git), evaluates them in closed loop and open loop, and writes
 results/<study>/<cell>.json, small enough to commit. Rerunning skips
 finished cells and finished steps of a cell, and resumes a killed training
-from its latest checkpoint. See mfjax/study and BUILD_NOTES "Studies".
+from its latest checkpoint. A stage whose recipe (config, and pretraining
+for imitation) matches a finished cell of any study is taken from that
+cell's run instead of trained again. See mfjax/study and BUILD_NOTES "Studies".
 """
 
 from __future__ import annotations
@@ -66,12 +68,18 @@ def main(argv=None) -> int:
   if args.dry_run:
     import os
 
+    from mfjax.study.cell import find_trained
+
     for cell in cells:
       done = os.path.exists(record_path(study, cell, args.results_root))
       print(f"{cell.name}: {'done' if done else 'to run'}")
-      for stage, steps in study.stage_steps(cell.row).items():
+      steps = study.stage_steps(cell.row)
+      lent = {} if done or not steps else find_trained(study, cell, steps, args.runs_root, args.results_root)
+      for stage in steps:
+        own = os.path.isdir(os.path.join(args.runs_root, study.name, cell.name, stage))
+        source = f" (trained in {lent[stage][1]})" if stage in lent and not own else ""
         print(f"  {stage}: --config {study.config} --variant {cell.row.variant} --set "
-              + " ".join(study.overrides(cell.row, stage, cell.seed)))
+              + " ".join(study.overrides(cell.row, stage, cell.seed)) + source)
     return 0
   from mfjax.study import run_cell
 

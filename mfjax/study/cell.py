@@ -11,6 +11,16 @@ study's spec of the row, the config of every stage, versions, git commit,
 machine, wall times, the training curves, every closed-loop episode and
 the open-loop metrics.
 
+Training is shared between cells with the same recipe: before a stage
+trains, the records under `results/` (every study's) are searched for one
+whose stage had the same config (and, for imitation, the same pretraining
+recipe; `recipe_keys`); when that cell's run directory holds the finished
+stage, this cell uses it as it is (read only) and its record names the
+source under `trained_in`. So the `damage`, `fusion` and `pretrain`
+studies' MaskFuser rows evaluate `main`'s trained models instead of
+training them again. A stage this cell has started itself is always
+finished in its own directory.
+
 Resuming is step by step: a stage whose run holds its final checkpoint is
 skipped, a stage with fewer steps continues from its latest checkpoint
 (`train_stage(resume=True)`), an evaluation whose file exists is read back.
@@ -22,6 +32,8 @@ runner off a cell while one works on it.
 from __future__ import annotations
 
 import dataclasses
+import glob
+import hashlib
 import json
 import os
 import platform
@@ -152,9 +164,59 @@ def _stage_done(run_dir: str, steps: int) -> bool:
   return step is not None and step >= steps
 
 
+def stage_configs(study: Study, cell: Cell) -> dict[str, dict]:
+  """{stage: the stage's full config as a dict (`config_to_dict`)}: what a record stores under "configs"."""
+  from mfjax.configs import config_to_dict, get_config
+
+  return {stage: config_to_dict(get_config(study.config, cell.row.variant, study.overrides(cell.row, stage, cell.seed)))
+          for stage in study.stage_steps(cell.row)}
+
+
+def recipe_keys(configs: dict[str, dict]) -> dict[str, str]:
+  """{stage: 16 hex digits} naming what a stage's training is: its config and, for imitation, the pretraining's key.
+
+  Two stages with one key train the same network from the same start with the same data stream, so one run
+  serves both (`find_trained`). `configs` is `stage_configs`' dict or a record's "configs".
+  """
+  keys, previous = {}, None
+  for stage in ("pretrain", "imitation"):
+    if stage in configs:
+      blob = json.dumps({"stage": stage, "config": configs[stage], "init": previous}, sort_keys=True)
+      keys[stage] = previous = hashlib.sha256(blob.encode()).hexdigest()[:16]
+  return keys
+
+
+def find_trained(study: Study, cell: Cell, steps: dict[str, int], runs_root: str = RUNS_ROOT,
+                 results_root: str = RESULTS_ROOT) -> dict[str, tuple[str, str]]:
+  """{stage: (run directory, "study/cell")}: finished runs of other cells' records with this cell's recipe per stage.
+
+  Records that do not parse are passed over here (their own cell refuses them); a match counts only when its run
+  directory under `runs_root` still holds the stage's final checkpoint.
+  """
+  keys = recipe_keys(stage_configs(study, cell))
+  found: dict[str, tuple[str, str]] = {}
+  for path in sorted(glob.glob(os.path.join(results_root, "*", "*.json"))):
+    try:
+      record = read_record(path)
+    except (CellRecordError, OSError, UnicodeDecodeError):
+      continue
+    if (record["study"], record["cell"]) == (study.name, cell.name) or not isinstance(record.get("configs"), dict):
+      continue
+    theirs = recipe_keys(record["configs"])
+    for stage, key in keys.items():
+      run_dir = os.path.join(runs_root, record["study"], record["cell"], stage)
+      if stage not in found and theirs.get(stage) == key and os.path.isdir(run_dir) and _stage_done(run_dir, steps[stage]):
+        found[stage] = (run_dir, f"{record['study']}/{record['cell']}")
+  return found
+
+
 def train_cell(study: Study, cell: Cell, directory: str, timing: _Timing, log: Callable[[str], None],
-               hooks: Hooks = Hooks(), progress: bool = False) -> dict[str, str]:
-  """Trains the cell's stages (skipping finished ones); returns {stage: run directory}."""
+               hooks: Hooks = Hooks(), progress: bool = False, trained: Optional[dict[str, tuple[str, str]]] = None
+               ) -> dict[str, str]:
+  """Trains the cell's stages (skipping finished ones); returns {stage: run directory}.
+
+  trained: `find_trained`'s runs, used for each stage this cell has not started in its own directory.
+  """
   from mfjax.configs import get_config
 
   train_stage = hooks.train_stage
@@ -163,6 +225,10 @@ def train_cell(study: Study, cell: Cell, directory: str, timing: _Timing, log: C
   runs = {}
   for stage, steps in study.stage_steps(cell.row).items():
     run_dir = os.path.join(directory, stage)
+    if not os.path.isdir(run_dir) and stage in (trained or {}):
+      runs[stage], source = trained[stage]
+      log(f"{cell.name}: {stage} from {source} ({runs[stage]})")
+      continue
     runs[stage] = run_dir
     if os.path.isdir(run_dir) and _stage_done(run_dir, steps):
       log(f"{cell.name}: {stage} done ({steps} steps)")
@@ -236,8 +302,9 @@ def open_loop_cell(study: Study, cell: Cell, runs: dict[str, str], directory: st
   if not os.path.isfile(path):
     log(f"{cell.name}: open-loop proxy, {ev.open_loop_frames} frames")
     start = time.perf_counter()
+    frames_dir = os.path.join(os.path.dirname(os.path.dirname(directory)), "_frames")  # runs/study/_frames
     result = evaluate_run(runs["imitation"], ev.suite, ev.world, ev.open_loop_frames, list(ev.mask_ratios),
-                                    list(study.damage(cell.row)), cache_dir=os.path.join(os.path.dirname(directory), "_frames"))
+                          list(study.damage(cell.row)), cache_dir=frames_dir)
     write_new_json(path, result)
     timing.add("open_loop", time.perf_counter() - start)
   with open(path) as f:
@@ -248,8 +315,8 @@ def open_loop_run(run_dir: str, suite: str, world: str, num_frames: int, mask_ra
                   cache_dir: str, load_model: Optional[Callable] = None) -> dict:
   """The open-loop proxy of a trained run: {damage mode: {str(ratio): metrics}} (`mfjax.eval.open_loop`).
 
-  The frame set (seed 0) is cached under cache_dir, named by a hash of its spec, so every cell of a study whose
-  sensors match renders it once and all are scored on the same frames.
+  The frame set (seed 0) is cached under cache_dir (`runs/study/_frames` for a cell), named by a hash of its spec,
+  so every cell of every study whose sensors match renders it once and all are scored on the same frames.
   """
   import hashlib
 
@@ -269,7 +336,6 @@ def open_loop_run(run_dir: str, suite: str, world: str, num_frames: int, mask_ra
 def run_cell(study: Study, cell: Cell, runs_root: str = RUNS_ROOT, results_root: str = RESULTS_ROOT,
              log: Callable[[str], None] = print, progress: bool = False, hooks: Hooks = Hooks()) -> dict:
   """Trains and evaluates one cell unless its record exists; returns its record (see the module docstring)."""
-  from mfjax.configs import config_to_dict, get_config
   from mfjax.train.run_lock import RunLock
 
   path = record_path(study, cell, results_root)
@@ -282,16 +348,19 @@ def run_cell(study: Study, cell: Cell, runs_root: str = RUNS_ROOT, results_root:
   origin = provenance()  # the code as this cell starts (a checkout may move on while it runs)
   with RunLock(directory):
     timing = _Timing(directory)
-    runs = train_cell(study, cell, directory, timing, log, hooks, progress) if cell.row.trained else {}
+    steps = study.stage_steps(cell.row)
+    trained = find_trained(study, cell, steps, runs_root, results_root) if steps else {}
+    runs = train_cell(study, cell, directory, timing, log, hooks, progress, trained) if cell.row.trained else {}
     closed = evaluate_cell(study, cell, runs, directory, timing, log, hooks)
     open_ = open_loop_cell(study, cell, runs, directory, timing, log, hooks)
-    configs = {stage: config_to_dict(get_config(study.config, cell.row.variant, study.overrides(cell.row, stage, cell.seed)))
-               for stage in study.stage_steps(cell.row)}
+    configs = stage_configs(study, cell)
     record = {
         "schema": CELL_SCHEMA, "study": study.name, "cell": cell.name, "row": cell.row.name, "seed": cell.seed,
         "spec": {"row": dataclasses.asdict(cell.row), "config": study.config, "budget": study.stage_steps(cell.row),
                  "set": list(study.set), "evaluation": dataclasses.asdict(study.evaluation)},
         "configs": configs,
+        "trained_in": {stage: trained[stage][1] for stage, run in runs.items()
+                       if stage in trained and run == trained[stage][0]},
         "training": {stage: _curve(run) for stage, run in runs.items()},
         "closed_loop": closed, "open_loop": open_,
         "wall_s": timing.data, "provenance": dict(origin, finished=time.strftime("%Y-%m-%dT%H:%M:%S%z")),

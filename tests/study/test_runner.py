@@ -29,7 +29,7 @@ def _study(**changes):
 
 def _ds(agent: str, ratio: float, index: int, repeat: int) -> float:
   """A made-up score per episode, known to the assertions."""
-  base = {"expert": 100.0, "maskfuser": 80.0, "transfuser": 60.0}[agent.split("-")[0]]
+  base = {"expert": 100.0, "transfuser": 60.0}.get(agent.split("-")[0], 80.0)
   return base - 40.0 * ratio - 3.0 * index + repeat
 
 
@@ -128,6 +128,48 @@ def test_a_killed_cell_resumes_its_stage_and_skips_what_finished(tmp_path):
   run_cell(study, cell, str(tmp_path / "runs"), str(tmp_path / "results"), log=lambda m: None, hooks=fakes.hooks())
   trains = [c for c in fakes.calls if c[0] == "train"]
   assert len(trains) == 1 and trains[0][1] == "imitation" and trains[0][3] is True  # pretrain skipped, imitation resumed
+
+
+def test_a_stage_with_the_same_recipe_is_taken_from_another_studys_finished_cell(tmp_path):
+  """Another study's record with this stage's config (and pretraining) lends its run; a new recipe trains."""
+  runs, results = str(tmp_path / "runs"), str(tmp_path / "results")
+  fakes = Fakes()
+  first = _study(name="first", seeds=[0], rows=[{"name": "maskfuser"}], reference="")
+  run_cell(first, first.cell("maskfuser-s0"), runs, results, log=lambda m: None, hooks=fakes.hooks())
+  second = _study(name="second", seeds=[0, 1], reference="", rows=[
+      {"name": "same"}, {"name": "augmented", "imitation_set": ["train.augment_mask_ratio=0.5"]}])
+  fakes.calls.clear()
+  records = [run_cell(second, c, runs, results, log=lambda m: None, hooks=fakes.hooks()) for c in second.cells()]
+  lent = f"{runs}/first/maskfuser-s0"
+  trains = [c for c in fakes.calls if c[0] == "train"]
+  assert trains == [  # seed 1 has no finished twin; the augmented row's imitation is a new recipe
+      ("train", "pretrain", f"{runs}/second/same-s1/pretrain", False, None, 4, 1),
+      ("train", "imitation", f"{runs}/second/same-s1/imitation", False, f"{runs}/second/same-s1/pretrain", 6, 1),
+      ("train", "imitation", f"{runs}/second/augmented-s0/imitation", False, f"{lent}/pretrain", 6, 0),
+      ("train", "imitation", f"{runs}/second/augmented-s1/imitation", False, f"{runs}/second/same-s1/pretrain", 6, 1),
+  ]
+  by_cell = {r["cell"]: r for r in records}
+  assert by_cell["same-s0"]["trained_in"] == {"pretrain": "first/maskfuser-s0", "imitation": "first/maskfuser-s0"}
+  assert by_cell["augmented-s0"]["trained_in"] == {"pretrain": "first/maskfuser-s0"}
+  assert by_cell["augmented-s1"]["trained_in"] == {"pretrain": "second/same-s1"} and by_cell["same-s1"]["trained_in"] == {}
+  assert [row["step"] for row in by_cell["same-s0"]["training"]["imitation"]] == [3, 6]
+  assert ("load", f"{lent}/imitation") in fakes.calls  # same-s0 drives the lent model
+  assert not os.path.exists(f"{runs}/second/same-s0/pretrain")  # nothing written into or copied from the lender
+
+  # A stage the cell began itself is finished where it began; a lender whose run is gone lends nothing.
+  third = _study(name="third", seeds=[0], rows=[{"name": "maskfuser"}], reference="")
+  os.makedirs(f"{runs}/third/maskfuser-s0/pretrain")
+  fakes.calls.clear()
+  run_cell(third, third.cell("maskfuser-s0"), runs, results, log=lambda m: None, hooks=fakes.hooks())
+  assert [c[1:4] for c in fakes.calls if c[0] == "train"] == [
+      ("pretrain", f"{runs}/third/maskfuser-s0/pretrain", True)]
+  import shutil
+  shutil.rmtree(f"{runs}/third/maskfuser-s0/pretrain")
+  shutil.rmtree(f"{runs}/second/same-s1")
+  fourth = _study(name="fourth", seeds=[1], rows=[{"name": "maskfuser"}], reference="")
+  fakes.calls.clear()
+  record = run_cell(fourth, fourth.cell("maskfuser-s1"), runs, results, log=lambda m: None, hooks=fakes.hooks())
+  assert [c[1] for c in fakes.calls if c[0] == "train"] == ["pretrain", "imitation"] and record["trained_in"] == {}
 
 
 def test_a_corrupt_record_is_refused_and_kept_and_records_are_never_overwritten(tmp_path):
