@@ -16,7 +16,8 @@ trains, the records under `results/` (every study's) are searched for one
 whose stage had the same config (and, for imitation, the same pretraining
 recipe; `recipe_keys`); when that cell's run directory holds the finished
 stage, this cell uses it as it is (read only) and its record names the
-source under `trained_in`. So the `damage`, `fusion` and `pretrain`
+source under `trained_in` (the choice is made once, on the cell's first
+start, and kept in `trained_in.json`). So the `damage`, `fusion` and `pretrain`
 studies' MaskFuser rows evaluate `main`'s trained models instead of
 training them again. A stage this cell has started itself is always
 finished in its own directory.
@@ -210,6 +211,26 @@ def find_trained(study: Study, cell: Cell, steps: dict[str, int], runs_root: str
   return found
 
 
+def _lent_runs(study: Study, cell: Cell, directory: str, runs_root: str, results_root: str) -> dict[str, tuple[str, str]]:
+  """The stages this cell takes from other cells, chosen once: `find_trained` on the first start, kept in
+  `trained_in.json`, so a resumed cell evaluates the models it began with (or is refused when they are gone)."""
+  steps = study.stage_steps(cell.row)
+  path = os.path.join(directory, "trained_in.json")
+  if os.path.isfile(path):
+    with open(path) as f:
+      trained = {stage: (run, source) for stage, (run, source) in json.load(f).items()}
+    gone = [run for stage, (run, _) in trained.items() if not (os.path.isdir(run) and _stage_done(run, steps[stage]))]
+    if gone:
+      raise CellRecordError(f"{directory} takes its training from {gone}, which no longer hold the finished runs; "
+                            f"move {directory} away to rerun the cell")
+    return trained
+  trained = {stage: lent for stage, lent in find_trained(study, cell, steps, runs_root, results_root).items()
+             if not os.path.isdir(os.path.join(directory, stage))} if steps else {}
+  if trained:
+    write_new_json(path, trained)
+  return trained
+
+
 def train_cell(study: Study, cell: Cell, directory: str, timing: _Timing, log: Callable[[str], None],
                hooks: Hooks = Hooks(), progress: bool = False, trained: Optional[dict[str, tuple[str, str]]] = None
                ) -> dict[str, str]:
@@ -348,8 +369,7 @@ def run_cell(study: Study, cell: Cell, runs_root: str = RUNS_ROOT, results_root:
   origin = provenance()  # the code as this cell starts (a checkout may move on while it runs)
   with RunLock(directory):
     timing = _Timing(directory)
-    steps = study.stage_steps(cell.row)
-    trained = find_trained(study, cell, steps, runs_root, results_root) if steps else {}
+    trained = _lent_runs(study, cell, directory, runs_root, results_root)
     runs = train_cell(study, cell, directory, timing, log, hooks, progress, trained) if cell.row.trained else {}
     closed = evaluate_cell(study, cell, runs, directory, timing, log, hooks)
     open_ = open_loop_cell(study, cell, runs, directory, timing, log, hooks)

@@ -156,6 +156,9 @@ def test_a_stage_with_the_same_recipe_is_taken_from_another_studys_finished_cell
   assert ("load", f"{lent}/imitation") in fakes.calls  # same-s0 drives the lent model
   assert not os.path.exists(f"{runs}/second/same-s0/pretrain")  # nothing written into or copied from the lender
 
+  assert json.load(open(f"{runs}/second/same-s0/trained_in.json"))["imitation"] == [f"{lent}/imitation",
+                                                                                     "first/maskfuser-s0"]
+
   # A stage the cell began itself is finished where it began; a lender whose run is gone lends nothing.
   third = _study(name="third", seeds=[0], rows=[{"name": "maskfuser"}], reference="")
   os.makedirs(f"{runs}/third/maskfuser-s0/pretrain")
@@ -170,6 +173,13 @@ def test_a_stage_with_the_same_recipe_is_taken_from_another_studys_finished_cell
   fakes.calls.clear()
   record = run_cell(fourth, fourth.cell("maskfuser-s1"), runs, results, log=lambda m: None, hooks=fakes.hooks())
   assert [c[1] for c in fakes.calls if c[0] == "train"] == ["pretrain", "imitation"] and record["trained_in"] == {}
+
+  # A killed cell that took its training from a run that is gone since is refused, not retrained under its results.
+  fifth = _study(name="fifth", seeds=[0], rows=[{"name": "maskfuser"}], reference="")
+  os.makedirs(f"{runs}/fifth/maskfuser-s0")
+  write_new_json(f"{runs}/fifth/maskfuser-s0/trained_in.json", {"imitation": [f"{runs}/gone/imitation", "gone/x-s0"]})
+  with pytest.raises(CellRecordError, match="no longer hold"):
+    run_cell(fifth, fifth.cell("maskfuser-s0"), runs, results, log=lambda m: None, hooks=fakes.hooks())
 
 
 def test_a_corrupt_record_is_refused_and_kept_and_records_are_never_overwritten(tmp_path):
