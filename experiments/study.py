@@ -68,16 +68,19 @@ def main(argv=None) -> int:
   if args.dry_run:
     import os
 
-    from mfjax.study.cell import find_trained
+    from mfjax.study import CellRecordError
+    from mfjax.study.cell import lent_runs
 
     for cell in cells:
       done = os.path.exists(record_path(study, cell, args.results_root))
       print(f"{cell.name}: {'done' if done else 'to run'}")
-      steps = study.stage_steps(cell.row)
-      lent = {} if done or not steps else find_trained(study, cell, steps, args.runs_root, args.results_root)
-      for stage in steps:
-        own = os.path.isdir(os.path.join(args.runs_root, study.name, cell.name, stage))
-        source = f" (trained in {lent[stage][1]})" if stage in lent and not own else ""
+      try:
+        lent = {} if done else lent_runs(study, cell, args.runs_root, args.results_root)
+      except CellRecordError as error:
+        print(f"  refused: {error}")
+        continue
+      for stage in study.stage_steps(cell.row):
+        source = f" (trained in {lent[stage][1]})" if stage in lent else ""
         print(f"  {stage}: --config {study.config} --variant {cell.row.variant} --set "
               + " ".join(study.overrides(cell.row, stage, cell.seed)) + source)
     return 0

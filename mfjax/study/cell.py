@@ -211,9 +211,16 @@ def find_trained(study: Study, cell: Cell, steps: dict[str, int], runs_root: str
   return found
 
 
-def _lent_runs(study: Study, cell: Cell, directory: str, runs_root: str, results_root: str) -> dict[str, tuple[str, str]]:
-  """The stages this cell takes from other cells, chosen once: `find_trained` on the first start, kept in
-  `trained_in.json`, so a resumed cell evaluates the models it began with (or is refused when they are gone)."""
+def lent_runs(study: Study, cell: Cell, runs_root: str = RUNS_ROOT, results_root: str = RESULTS_ROOT,
+              keep: bool = False) -> dict[str, tuple[str, str]]:
+  """{stage: (run directory, "study/cell")}: the stages this cell takes from other cells.
+
+  Chosen once: the cell's `trained_in.json` when it exists (CellRecordError when a run it names no longer holds
+  its finished stage, so a resumed cell evaluates the models it began with or nothing), otherwise `find_trained`
+  for the stages the cell has not begun itself, written to `trained_in.json` when `keep` (the runner; `--dry_run`
+  only looks).
+  """
+  directory = cell_dir(study, cell, runs_root)
   steps = study.stage_steps(cell.row)
   path = os.path.join(directory, "trained_in.json")
   if os.path.isfile(path):
@@ -226,7 +233,7 @@ def _lent_runs(study: Study, cell: Cell, directory: str, runs_root: str, results
     return trained
   trained = {stage: lent for stage, lent in find_trained(study, cell, steps, runs_root, results_root).items()
              if not os.path.isdir(os.path.join(directory, stage))} if steps else {}
-  if trained:
+  if trained and keep:
     write_new_json(path, trained)
   return trained
 
@@ -339,8 +346,6 @@ def open_loop_run(run_dir: str, suite: str, world: str, num_frames: int, mask_ra
   The frame set (seed 0) is cached under cache_dir (`runs/study/_frames` for a cell), named by a hash of its spec,
   so every cell of every study whose sensors match renders it once and all are scored on the same frames.
   """
-  import hashlib
-
   from mfjax.eval import get_suite
   from mfjax.eval.open_loop import build_frame_set, frame_set_spec, open_loop_metrics
 
@@ -369,7 +374,7 @@ def run_cell(study: Study, cell: Cell, runs_root: str = RUNS_ROOT, results_root:
   origin = provenance()  # the code as this cell starts (a checkout may move on while it runs)
   with RunLock(directory):
     timing = _Timing(directory)
-    trained = _lent_runs(study, cell, directory, runs_root, results_root)
+    trained = lent_runs(study, cell, runs_root, results_root, keep=True)
     runs = train_cell(study, cell, directory, timing, log, hooks, progress, trained) if cell.row.trained else {}
     closed = evaluate_cell(study, cell, runs, directory, timing, log, hooks)
     open_ = open_loop_cell(study, cell, runs, directory, timing, log, hooks)
