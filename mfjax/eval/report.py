@@ -6,7 +6,8 @@
 writes into out_dir (it never overwrites an existing `results.json`):
   * results.json: per agent, the `closed_loop.evaluate` result without the
     recordings (suite tag and routes, per-route records, per-mask-ratio
-    aggregates, timing);
+    aggregates, timing); written last and whole (`write_new_json`), so its
+    presence means the evaluation finished;
   * results.md: per agent and mask ratio DS, RC, IS (the infraction
     penalty), each mean +- std over the repeats, the infractions per km and
     the outside-route-lanes percentage (pooled over routes and repeats, as
@@ -28,6 +29,7 @@ from mfjax.eval.closed_loop import as_world, eval_env, evaluate
 from mfjax.eval.gifs import write_route_gif
 from mfjax.eval.metrics import INFRACTION_NAMES
 from mfjax.eval.suites import Suite
+from mfjax.integrity import write_new_json
 
 SHORT_NAMES = {"collisions_pedestrian": "ped", "collisions_vehicle": "veh", "collisions_layout": "layout",
                "red_light": "red", "stop_infraction": "stop", "route_dev": "dev", "vehicle_blocked": "blocked",
@@ -111,11 +113,10 @@ def run_closed_loop(agents: Sequence, suite: Suite, world="cpu", mask_ratios: Se
         print(f"  ratio {ratio}: DS {s['ds']:.2f} +- {s['ds_std']:.2f}  RC {s['rc']:.2f}  IS {s['penalty']:.3f}  "
               f"({result['timing']['wall_s']:.0f} s, {result['timing']['route_sim_s_per_wall_s']:.1f} sim-s/wall-s)",
               flush=True)
-  with open(path, "w") as f:
-    json.dump(_jsonable(results), f, indent=1)
   table = markdown_table(results)
   with open(os.path.join(out_dir, "results.md"), "w") as f:
     f.write(table)
+  write_new_json(path, _jsonable(results))  # last, whole or not at all: its presence marks a finished evaluation
   return {"results": results, "table": table, "gifs": gifs, "out_dir": out_dir}
 
 

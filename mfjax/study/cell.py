@@ -3,8 +3,8 @@
     record = run_cell(study, study.cell("maskfuser-s0"))    # -> results/<study>/maskfuser-s0.json
 
 A cell's work lives in `runs/study/<study>/<cell>/` (out of git): `pretrain/`
-and `imitation/` training runs, `closed_loop/results.json`,
-`open_loop.json`, and `timing.json` (wall seconds per step of the cell,
+and `imitation/` training runs, `closed_loop/agents/<agent>/` (one closed
+loop per damage mode) joined into `closed_loop/results.json`, `open_loop.json`, and `timing.json` (wall seconds per step of the cell,
 added to across resumes). Its record, `results/<study>/<cell>.json`, is
 written last, once, and is small enough to commit (`CELL_SCHEMA`): the
 study's spec of the row, the config of every stage, versions, git commit,
@@ -24,7 +24,8 @@ finished in its own directory.
 
 Resuming is step by step: a stage whose run holds its final checkpoint is
 skipped, a stage with fewer steps continues from its latest checkpoint
-(`train_stage(resume=True)`), an evaluation whose file exists is read back.
+(`train_stage(resume=True)`), an evaluation whose file exists is read back
+(the closed loop agent by agent).
 A finished record is never rewritten, and a record that does not parse is
 refused, not trusted. `RUN/run.lock` on the cell directory keeps a second
 runner off a cell while one works on it.
@@ -281,11 +282,16 @@ def _trim_result(result: dict) -> dict:
 
 def evaluate_cell(study: Study, cell: Cell, runs: dict[str, str], directory: str, timing: _Timing,
                   log: Callable[[str], None], hooks: Hooks = Hooks()) -> dict:
-  """The closed loop of the cell (every damage mode of the study; the expert at ratio 0): {mode: result}."""
+  """The closed loop of the cell (every damage mode of the study; the expert at ratio 0): {mode: result}.
+
+  Each agent (one per damage mode) is evaluated into its own
+  `closed_loop/agents/<agent>/results.json`, so a killed evaluation resumes
+  at the first agent without results; when all have them, they are joined
+  into `closed_loop/results.json`, which is what later runs read.
+  """
   out_dir = os.path.join(directory, "closed_loop")
   path = os.path.join(out_dir, "results.json")
   ev = study.evaluation
-  names = {}
   if not os.path.isfile(path):
     from mfjax.eval import ExpertAgent, get_suite, model_agent
 
@@ -302,13 +308,19 @@ def evaluate_cell(study: Study, cell: Cell, runs: dict[str, str], directory: str
         agent.check_ratios(list(ev.mask_ratios))
     else:
       agents = [ExpertAgent()]
-    log(f"{cell.name}: closed loop, {ev.suite} x {ev.repeats} repeats at {list(ev.mask_ratios)}")
-    start = time.perf_counter()
-    run_closed_loop(agents, get_suite(ev.suite), ev.world, list(ev.mask_ratios), ev.repeats, out_dir, (),
-                    verbose=False)
-    timing.add("closed_loop", time.perf_counter() - start)
-  with open(path) as f:
-    results = json.load(f)
+    joined = {}
+    for agent in agents:
+      agent_dir = os.path.join(out_dir, "agents", agent.name)
+      agent_path = os.path.join(agent_dir, "results.json")
+      if not os.path.isfile(agent_path):
+        log(f"{cell.name}: closed loop of {agent.name}, {ev.suite} x {ev.repeats} repeats at {list(ev.mask_ratios)}")
+        start = time.perf_counter()
+        run_closed_loop([agent], get_suite(ev.suite), ev.world, list(ev.mask_ratios), ev.repeats, agent_dir, (),
+                        verbose=False)
+        timing.add("closed_loop", time.perf_counter() - start)
+      joined[agent.name] = _read_json(agent_path)[agent.name]
+    write_new_json(path, joined)
+  results = _read_json(path)
   if cell.row.trained:
     names = {d: cell.row.name + ("" if d == "patch" else f"-{d}") for d in study.damage(cell.row)}
   else:
@@ -317,6 +329,15 @@ def evaluate_cell(study: Study, cell: Cell, runs: dict[str, str], directory: str
   if missing:
     raise CellRecordError(f"{path} lacks agents {missing}; move {out_dir} away to rerun its evaluation")
   return {mode: _trim_result(results[name]) for mode, name in names.items()}
+
+
+def _read_json(path: str) -> dict:
+  """A JSON file of a cell's work directory; CellRecordError (not a parse error) when it is not whole."""
+  try:
+    with open(path) as f:
+      return json.load(f)
+  except json.JSONDecodeError as error:
+    raise CellRecordError(f"{path} is not valid JSON ({error}); move it away to rerun that evaluation") from None
 
 
 def open_loop_cell(study: Study, cell: Cell, runs: dict[str, str], directory: str, timing: _Timing,

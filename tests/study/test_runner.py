@@ -36,8 +36,8 @@ def _ds(agent: str, ratio: float, index: int, repeat: int) -> float:
 class Fakes:
   """Stand-ins that record their calls and write what the real ones write (checkpoints, results.json)."""
 
-  def __init__(self, fail_stage=None):
-    self.calls, self.fail_stage, self.seed_of = [], fail_stage, {}
+  def __init__(self, fail_stage=None, fail_agent=None):
+    self.calls, self.fail_stage, self.fail_agent, self.seed_of = [], fail_stage, fail_agent, {}
 
   def train_stage(self, config, stage, run_dir, resume=False, init_from=None, progress=False):
     self.calls.append(("train", stage, run_dir, resume, init_from, config.train.steps, config.train.seed))
@@ -59,6 +59,10 @@ class Fakes:
 
   def run_closed_loop(self, agents, suite, world, ratios, repeats, out_dir, gifs, verbose=False):
     self.calls.append(("closed_loop", tuple(a.name for a in agents), tuple(ratios), repeats))
+    if self.fail_agent in [a.name for a in agents]:
+      self.fail_agent = None
+      os.makedirs(out_dir, exist_ok=True)  # killed mid-evaluation: a directory, no results.json
+      raise KeyboardInterrupt("killed")
     results = {}
     for agent in agents:
       mine = [0.0] if agent.name == "expert" else ratios
@@ -103,8 +107,9 @@ def test_a_study_runs_every_cell_once_and_a_rerun_skips_them(tmp_path):
   ]
   closed = [c for c in fakes.calls if c[0] == "closed_loop"]
   assert closed[0] == ("closed_loop", ("expert",), (0.0, 0.5), 2)
-  assert closed[1] == ("closed_loop", ("maskfuser", "maskfuser-token"), (0.0, 0.5), 2)
-  assert closed[3] == ("closed_loop", ("transfuser",), (0.0, 0.5), 2)  # no token damage without joint tokens
+  assert closed[1:3] == [("closed_loop", ("maskfuser",), (0.0, 0.5), 2),  # one agent per damage mode, in turn
+                         ("closed_loop", ("maskfuser-token",), (0.0, 0.5), 2)]
+  assert closed[5] == ("closed_loop", ("transfuser",), (0.0, 0.5), 2)  # no token damage without joint tokens
   record = read_record(record_path(study, study.cell("maskfuser-s1"), str(tmp_path / "results")))
   assert record["seed"] == 1 and set(record["closed_loop"]) == {"patch", "token"}
   assert record["configs"]["imitation"]["train"]["seed"] == 1 and record["configs"]["pretrain"]["train"]["steps"] == 4
@@ -128,6 +133,33 @@ def test_a_killed_cell_resumes_its_stage_and_skips_what_finished(tmp_path):
   run_cell(study, cell, str(tmp_path / "runs"), str(tmp_path / "results"), log=lambda m: None, hooks=fakes.hooks())
   trains = [c for c in fakes.calls if c[0] == "train"]
   assert len(trains) == 1 and trains[0][1] == "imitation" and trains[0][3] is True  # pretrain skipped, imitation resumed
+
+
+def test_a_killed_evaluation_resumes_at_the_first_agent_without_results(tmp_path):
+  """The closed loop runs agent by agent: one killed mid-way reruns that agent alone; the record has every mode."""
+  study = _study(rows=[{"name": "maskfuser"}], seeds=[0])
+  cell = study.cell("maskfuser-s0")
+  runs, results = str(tmp_path / "runs"), str(tmp_path / "results")
+  fakes = Fakes(fail_agent="maskfuser-token")
+  with pytest.raises(KeyboardInterrupt):
+    run_cell(study, cell, runs, results, log=lambda m: None, hooks=fakes.hooks())
+  closed = f"{runs}/t/maskfuser-s0/closed_loop"
+  assert os.path.isfile(f"{closed}/agents/maskfuser/results.json") and not os.path.exists(f"{closed}/results.json")
+  fakes.calls.clear()
+  record = run_cell(study, cell, runs, results, log=lambda m: None, hooks=fakes.hooks())
+  assert [c for c in fakes.calls if c[0] in ("train", "closed_loop")] == [
+      ("closed_loop", ("maskfuser-token",), (0.0, 0.5), 2)]
+  assert set(record["closed_loop"]) == {"patch", "token"}
+  assert set(json.load(open(f"{closed}/results.json"))) == {"maskfuser", "maskfuser-token"}
+  assert record["closed_loop"]["patch"]["routes"][0]["ds"] == _ds("maskfuser", 0.0, 0, 0)
+
+  # A torn per-agent file is refused by name, not trusted.
+  other = _study(name="u", rows=[{"name": "maskfuser"}], seeds=[0])
+  torn = f"{runs}/u/maskfuser-s0/closed_loop/agents/maskfuser/results.json"
+  os.makedirs(os.path.dirname(torn))
+  open(torn, "w").write('{"maskfuser": {"su')
+  with pytest.raises(CellRecordError, match="agents/maskfuser/results.json is not valid JSON"):
+    run_cell(other, other.cell("maskfuser-s0"), runs, results, log=lambda m: None, hooks=fakes.hooks())
 
 
 def test_a_stage_with_the_same_recipe_is_taken_from_another_studys_finished_cell(tmp_path):
