@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import functools
 import json
+import logging
 import os
 import warnings
 from typing import Any, Optional
@@ -152,12 +153,24 @@ def _warn_broken(directory: str, broken: list[tuple[int, str]], using: Optional[
                   + (f"using step {using}" if using is not None else "no complete step is left"), stacklevel=3)
 
 
+class _DropReadOnlyNotice(logging.Filter):
+  """Drops orbax's warning that a read-only manager's directory is read only (logged on every load)."""
+
+  def filter(self, record: logging.LogRecord) -> bool:
+    return not record.getMessage().startswith("Given directory is read only")
+
+
+logging.getLogger("absl").addFilter(_DropReadOnlyNotice())
+
+
 def read_only_manager(run_dir: str) -> ocp.CheckpointManager:
   """An orbax manager that reads RUN/checkpoints and never writes."""
   directory = os.path.join(os.path.abspath(run_dir), "checkpoints")
   if not os.path.isdir(directory):
     raise FileNotFoundError(f"{run_dir} holds no checkpoints/ directory (expected a training run directory)")
-  return ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(read_only=True))
+  # The options orbax would set for read_only itself (it warns when it has to), so loading logs nothing.
+  options = ocp.CheckpointManagerOptions(read_only=True, save_interval_steps=0, create=False)
+  return ocp.CheckpointManager(directory, options=options)
 
 
 def read_run_item(directory: str, step: int) -> Optional[dict]:
