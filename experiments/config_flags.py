@@ -43,9 +43,9 @@ def add_set(parser: argparse.ArgumentParser, example: str = "world.traffic.num_v
   parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help=f"{what}, e.g. {example}")
 
 
-def add_checkpoint(parser: argparse.ArgumentParser, what: str = "") -> None:
+def add_checkpoint(parser: argparse.ArgumentParser) -> None:
   """--checkpoint and --step: the trained model a command loads (`mfjax.checkpoints.load_model`)."""
   parser.add_argument("--checkpoint", default=None,
-                      help=f"training run directory or exported model{what} (default: the embedded cpu-preset model, "
+                      help="training run directory or exported model (default: the embedded cpu-preset model, "
                            "mfjax/assets/cpu_imitation)")
   parser.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
