@@ -1,21 +1,9 @@
-"""experiments.closed_loop: --help, and a tiny end-to-end run from a training checkpoint to JSON + markdown + GIF."""
+"""experiments.closed_loop: a tiny end-to-end run from a training checkpoint to JSON + markdown + GIF (its --help: test_entry_points)."""
 
 import json
 import os
-import subprocess
-import sys
 
 import pytest
-
-REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-
-def test_help_works():
-  out = subprocess.run([sys.executable, "-m", "experiments.closed_loop", "--help"], cwd=REPO, capture_output=True,
-                       text=True, timeout=120)
-  assert out.returncode == 0, out.stderr
-  for flag in ("--checkpoint", "--agent", "--suite", "--world", "--mask_ratios", "--repeats", "--out_dir", "--gif_routes"):
-    assert flag in out.stdout
 
 
 @pytest.mark.slow(seconds=190)

@@ -100,6 +100,12 @@ def test_help(module, help_outputs):
   assert help_outputs[module]["code"] == 0 and "usage" in help_outputs[module]["stdout"], help_outputs[module]
 
 
+def test_closed_loop_help_lists_its_flags(help_outputs):
+  text = help_outputs["experiments.closed_loop"]["stdout"]
+  for flag in ("--checkpoint", "--agent", "--suite", "--world", "--mask_ratios", "--repeats", "--out_dir", "--gif_routes"):
+    assert flag in text
+
+
 def test_the_config_flags_mean_the_same_in_every_entry_point(help_outputs):
   """No `--preset`: `--config` is a Config preset, `--world` a world preset (with the same choices) everywhere."""
   import pathlib
