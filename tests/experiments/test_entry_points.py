@@ -41,6 +41,7 @@ HELP_MODULES = [
     "experiments.bench_train",
     "experiments.hlo_ops",
     "experiments.attention",
+    "experiments.data_stream",
     "experiments.profile_train",
     "experiments.bench_compile_flags",
     "experiments.suite_report",

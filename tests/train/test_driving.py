@@ -80,6 +80,33 @@ def test_in_loop_run_killed_and_resumed_ends_where_an_uninterrupted_one_does(tmp
   assert [r["total"] for r in split_rows] == [r["total"] for r in full_rows]
 
 
+@pytest.mark.slow(seconds=20)
+def test_the_replayed_label_stream_is_what_the_runs_replay_ring_holds(tmp_path):
+  """`mfjax.train.data_stream` replays a run's frames without sensors: the finished run's ring holds its last frames.
+
+  The tiny preset rotates the imitation frames' LiDAR (and so their waypoint labels), so the replay's rotation
+  is covered too. The run reuses this file's compiled programs.
+  """
+  import orbax.checkpoint as ocp
+
+  from mfjax.train.data_stream import replay_label_stream, ring_means
+
+  config = get_config("tiny")
+  assert config.train.lidar_rotation_deg > 0 and config.train.lidar_rotation_prob > 0
+  run_training(config, "imitation", str(tmp_path / "run"), progress=False)
+  buffer = ocp.PyTreeCheckpointer().restore(str(tmp_path / "run" / "checkpoints" / "4" / "loop"))["buffer"]
+  waypoints = np.asarray(buffer["data"][1]["waypoints"])[0]  # [capacity, T, 2], device 0 (the only one)
+  insert, size = int(np.asarray(buffer["insert"])[0]), int(np.asarray(buffer["size"])[0])
+  stream = replay_label_stream(config, "imitation", 4)
+  assert len(stream.label_abs_m) == (14 + 4) * 4 and size == 64  # 14 warm-up collects + 4, of 4 envs x 1 frame
+  oldest_first = (insert - size + np.arange(size)) % size
+  np.testing.assert_allclose(np.abs(waypoints[oldest_first]).mean(axis=(1, 2)), stream.label_abs_m[-size:],
+                             rtol=0, atol=1e-6)
+  ring = ring_means(stream, config.rollout, 4)
+  assert ring["ring_frames"].tolist() == [60, 64, 64, 64]
+  assert ring["zero_l1_m"][-1] == pytest.approx(float(np.abs(waypoints).mean()), rel=1e-5)
+
+
 def test_bad_arguments_fail_before_anything_is_written(tmp_path):
   out = tmp_path / "run"
   with pytest.raises(ConfigError, match="rollout.num_envs"):
