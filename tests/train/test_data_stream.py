@@ -15,7 +15,7 @@ from mfjax.train.data_stream import AT_REST_MPS, LabelStream, check_expert_behav
 
 def fifo_means(values, speeds, per_collect, warm_collects, capacity, updates_per_iteration, updates):
   """Plain replay: a list as the ring, collect by collect, the means at each update."""
-  ring, out, frame, collects = [], [], 0, 0
+  ring, out, frame = [], [], 0
   for _ in range(warm_collects):
     ring.extend(range(frame, frame + per_collect))
     frame += per_collect
