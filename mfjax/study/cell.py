@@ -4,7 +4,8 @@
 
 A cell's work lives in `runs/study/<study>/<cell>/` (out of git): `pretrain/`
 and `imitation/` training runs, `closed_loop/agents/<agent>/` (one closed
-loop per damage mode) joined into `closed_loop/results.json`, `open_loop.json`, and `timing.json` (wall seconds per step of the cell,
+loop per damage mode) joined into `closed_loop/results.json`,
+`open_loop.json`, and `timing.json` (wall seconds per step of the cell,
 added to across resumes). Its record, `results/<study>/<cell>.json`, is
 written last, once, and is small enough to commit (`CELL_SCHEMA`): the
 study's spec of the row, the config of every stage, versions, git commit,
