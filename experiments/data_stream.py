@@ -4,7 +4,7 @@
         --run runs/study/main/transfuser-s0/imitation --out docs/data_stream.png --json data_stream.json
 
 For each run (an in-loop training run directory whose behaviour is the
-expert alone) this replays the run's frames without sensors
+expert alone, trained on --devices devices) this replays the run's frames without sensors
 (`mfjax.train.data_stream`: the same env keys and expert actions, one replay
 per distinct world, rollout and seed) and draws, against the update:
   1. the run's logged `waypoints` loss (L1, m) and, dashed, the L1 a zero
@@ -38,6 +38,7 @@ def main(argv=None) -> dict:
   parser.add_argument("--run", action="append", required=True, help="training run directory (repeatable)")
   parser.add_argument("--out", default="docs/data_stream.png", help="the figure (PNG)")
   parser.add_argument("--json", default=None, help="also write the curves here")
+  parser.add_argument("--devices", type=int, default=1, help="the devices the runs trained on (their envs' keys)")
   args = parser.parse_args(argv)
 
   import matplotlib
@@ -72,7 +73,7 @@ def main(argv=None) -> dict:
     config = mine[0]["config"]
     print(f"replaying seed {config.train.seed}: {updates} updates of {config.rollout.num_envs} envs "
           f"({', '.join(r['run'] for r in mine)})", flush=True)
-    stream = replay_label_stream(config, mine[0]["stage"], updates)
+    stream = replay_label_stream(config, mine[0]["stage"], updates, args.devices)
     streams[key] = ring_means(stream, config.rollout, updates)
 
   keys = list(streams)

@@ -98,9 +98,9 @@ def test_the_replayed_label_stream_is_what_the_runs_replay_ring_holds(tmp_path):
   waypoints = np.asarray(buffer["data"][1]["waypoints"])[0]  # [capacity, T, 2], device 0 (the only one)
   insert, size = int(np.asarray(buffer["insert"])[0]), int(np.asarray(buffer["size"])[0])
   stream = replay_label_stream(config, "imitation", 4)
-  assert len(stream.label_abs_m) == (14 + 4) * 4 and size == 64  # 14 warm-up collects + 4, of 4 envs x 1 frame
+  assert stream.label_abs_m.shape == (1, (14 + 4) * 4) and size == 64  # 14 warm-up collects + 4, 4 envs x 1 frame
   oldest_first = (insert - size + np.arange(size)) % size
-  np.testing.assert_allclose(np.abs(waypoints[oldest_first]).mean(axis=(1, 2)), stream.label_abs_m[-size:],
+  np.testing.assert_allclose(np.abs(waypoints[oldest_first]).mean(axis=(1, 2)), stream.label_abs_m[0, -size:],
                              rtol=0, atol=1e-6)
   ring = ring_means(stream, config.rollout, 4)
   assert ring["ring_frames"].tolist() == [60, 64, 64, 64]
