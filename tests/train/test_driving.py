@@ -66,7 +66,13 @@ def test_in_loop_run_killed_and_resumed_ends_where_an_uninterrupted_one_does(tmp
 
   All runs of one config in a process (here three, and any earlier test's) share one compiled program each for
   collecting frames (warm-up and iterations), sampling and updating: run_training keeps its programs.
+  The uninterrupted run's saved ring also checks `mfjax.train.data_stream`'s sensor-free replay of its frames
+  (the tiny preset rotates the imitation frames' LiDAR and waypoint labels, so the rotation is covered).
   """
+  import orbax.checkpoint as ocp
+
+  from mfjax.train.data_stream import replay_label_stream, ring_means
+
   config = get_config("tiny")
   full = run_training(config, "imitation", str(tmp_path / "full"), progress=False)
   run_training(config, "imitation", str(tmp_path / "split"), stop_at=2, progress=False)
@@ -79,22 +85,9 @@ def test_in_loop_run_killed_and_resumed_ends_where_an_uninterrupted_one_does(tmp
   split_rows = read_metrics(str(tmp_path / "split" / "metrics.jsonl"))
   assert [r["total"] for r in split_rows] == [r["total"] for r in full_rows]
 
-
-@pytest.mark.slow(seconds=20)
-def test_the_replayed_label_stream_is_what_the_runs_replay_ring_holds(tmp_path):
-  """`mfjax.train.data_stream` replays a run's frames without sensors: the finished run's ring holds its last frames.
-
-  The tiny preset rotates the imitation frames' LiDAR (and so their waypoint labels), so the replay's rotation
-  is covered too. The run reuses this file's compiled programs.
-  """
-  import orbax.checkpoint as ocp
-
-  from mfjax.train.data_stream import replay_label_stream, ring_means
-
-  config = get_config("tiny")
+  # The replay: the finished run's ring holds exactly the replay's last frames.
   assert config.train.lidar_rotation_deg > 0 and config.train.lidar_rotation_prob > 0
-  run_training(config, "imitation", str(tmp_path / "run"), progress=False)
-  buffer = ocp.PyTreeCheckpointer().restore(str(tmp_path / "run" / "checkpoints" / "4" / "loop"))["buffer"]
+  buffer = ocp.PyTreeCheckpointer().restore(str(tmp_path / "full" / "checkpoints" / "4" / "loop"))["buffer"]
   waypoints = np.asarray(buffer["data"][1]["waypoints"])[0]  # [capacity, T, 2], device 0 (the only one)
   insert, size = int(np.asarray(buffer["insert"])[0]), int(np.asarray(buffer["size"])[0])
   stream = replay_label_stream(config, "imitation", 4)
