@@ -281,6 +281,11 @@ def _trim_result(result: dict) -> dict:
           "repeats": result["repeats"], "summary": result["summary"], "routes": routes, "timing": result["timing"]}
 
 
+def _agent_name(cell: Cell, damage: str) -> str:
+  """The closed-loop agent of a trained cell's row under one damage mode: 'maskfuser', 'maskfuser-token', ..."""
+  return cell.row.name + ("" if damage == "patch" else f"-{damage}")
+
+
 def evaluate_cell(study: Study, cell: Cell, runs: dict[str, str], directory: str, timing: _Timing,
                   log: Callable[[str], None], hooks: Hooks = Hooks()) -> dict:
   """The closed loop of the cell (every damage mode of the study; the expert at ratio 0): {mode: result}.
@@ -303,7 +308,7 @@ def evaluate_cell(study: Study, cell: Cell, runs: dict[str, str], directory: str
       from mfjax.checkpoints import load_model
     if cell.row.trained:
       config, params, _ = load_model(runs["imitation"])
-      agents = [model_agent(config, params, name=cell.row.name + ("" if d == "patch" else f"-{d}"), damage=d)
+      agents = [model_agent(config, params, name=_agent_name(cell, d), damage=d)
                 for d in study.damage(cell.row)]
       for agent in agents:
         agent.check_ratios(list(ev.mask_ratios))
@@ -323,7 +328,7 @@ def evaluate_cell(study: Study, cell: Cell, runs: dict[str, str], directory: str
     write_new_json(path, joined)
   results = _read_json(path)
   if cell.row.trained:
-    names = {d: cell.row.name + ("" if d == "patch" else f"-{d}") for d in study.damage(cell.row)}
+    names = {d: _agent_name(cell, d) for d in study.damage(cell.row)}
   else:
     names = {"none": next(iter(results))}
   missing = [n for n in names.values() if n not in results]
