@@ -13,6 +13,11 @@ What it shows, per damage mode of the study:
   the shared routes: `seeds_routes_difference_ci`. With one seed per row an
   interval covers the route and traffic noise only, never the spread
   between training runs; the table says how many seeds each side has.
+- **What damage costs** (for a study with ratios above 0): each row's DS
+  at ratio r minus its DS at 0, paired over routes *and* seeds (the same
+  trained model at both ratios), with the share of the score kept, and
+  that change minus the reference row's: the paper's "keeps more of its
+  score" question, apart from which row drives better undamaged.
 - The **open-loop proxy** per row and ratio (mean +- std over seeds).
 - Figures: DS against the mask ratio with the 95 % intervals as error bars;
   the training losses of every row per stage (each seed thin, the mean
@@ -166,6 +171,58 @@ def difference_table(study: Study, records: Sequence[dict], mode: str) -> str:
   return "\n".join(lines)
 
 
+CHANGE_RANGE = (-100.0, 100.0)  # a difference of two driving scores' range
+
+
+def damage_change_matrix(records: Sequence[dict], mode: str, ratio: float) -> Optional[np.ndarray]:
+  """[seeds, routes] of each seed's per-route DS at `ratio` minus its DS at 0 (means over repeats), or None."""
+  at_ratio, at_zero = route_matrix(records, mode, ratio), route_matrix(records, mode, 0.0)
+  if at_ratio is None or at_zero is None:
+    return None
+  if at_ratio.shape != at_zero.shape:
+    raise ValueError(f"{mode}: a seed has DS at r={ratio} but not at r=0 (or other routes)")
+  return at_ratio - at_zero
+
+
+def damage_tables(study: Study, records: Sequence[dict], mode: str) -> Optional[str]:
+  """What damage costs each row (DS at r minus DS at 0, paired over routes and seeds; the share kept) and how that
+  change compares with the reference row's (paired over routes, seeds drawn per row); None without ratios > 0."""
+  ratios = [r for r in study.evaluation.mask_ratios if r > 0]
+  rows = _by_row(records)
+  if not ratios:
+    return None
+  lines = ["| row | seeds | mask ratio | DS at 0 | DS at r | change (r minus 0) | 95 % CI | share kept |",
+           "|---|---|---|---|---|---|---|---|"]
+  for spec in study.rows:
+    recs = rows.get(spec.name, [])
+    if not recs or recs[0]["seed"] is None:
+      continue
+    for ratio in ratios:
+      change = damage_change_matrix(recs, mode, ratio)
+      if change is None:
+        continue
+      zero, damaged = route_matrix(recs, mode, 0.0).mean(), route_matrix(recs, mode, ratio).mean()
+      ci = stats.seeds_routes_mean_ci(change, bounds=CHANGE_RANGE)
+      kept = "-" if zero <= 0 else f"{100.0 * damaged / zero:.0f} %"
+      lines.append(f"| {spec.name} | {len(change)} | {ratio:g} | {zero:.1f} | {damaged:.1f} | {ci.mean:+.1f} | "
+                   f"[{ci.low:+.1f}, {ci.high:+.1f}] | {kept} |")
+  ref = study.reference
+  if ref in rows:
+    lines += ["", f"| row's change minus {ref}'s | mask ratio | seeds (row / {ref}) | difference | 95 % CI | routes |",
+              "|---|---|---|---|---|---|"]
+    for spec in study.rows:
+      if spec.name == ref or spec.name not in rows or rows[spec.name][0]["seed"] is None:
+        continue
+      for ratio in ratios:
+        a, b = damage_change_matrix(rows[ref], mode, ratio), damage_change_matrix(rows[spec.name], mode, ratio)
+        if a is None or b is None:
+          continue
+        ci = stats.seeds_routes_difference_ci(a, b, bounds=CHANGE_RANGE)
+        lines.append(f"| {spec.name} | {ratio:g} | {len(b)} / {len(a)} | {ci.mean:+.1f} | "
+                     f"[{ci.low:+.1f}, {ci.high:+.1f}] | {ci.n} |")
+  return "\n".join(lines)
+
+
 def open_loop_table(study: Study, records: Sequence[dict], mode: str) -> Optional[str]:
   rows = _by_row(records)
   found = [(spec, rows[spec.name]) for spec in study.rows
@@ -302,6 +359,12 @@ def build_report(study: Study, records: Sequence[dict], figures_dir: Optional[st
   for mode in study.evaluation.damage:
     lines += [f"## Damage `{mode}`", "", "### Driving score", "", driving_table(study, records, mode), "",
               "### Paired differences", "", difference_table(study, records, mode), ""]
+    kept = damage_tables(study, records, mode)
+    if kept and records:
+      lines += ["### What damage costs", "",
+                "Each row's DS at a mask ratio minus its DS at 0, paired over routes and seeds (the same trained "
+                f"model at both ratios), and the share of its score it keeps; below, that change minus "
+                f"{study.reference}'s, where above 0 means the row loses less.", "", kept, ""]
     ol = open_loop_table(study, records, mode)
     if ol:
       lines += ["### Open-loop proxy", "", ol, ""]

@@ -30,7 +30,8 @@ def _study(**changes):
 def _ds(agent: str, ratio: float, index: int, repeat: int) -> float:
   """A made-up score per episode, known to the assertions."""
   base = {"expert": 100.0, "transfuser": 60.0}.get(agent.split("-")[0], 80.0)
-  return base - 40.0 * ratio - 3.0 * index + repeat
+  cost = {"transfuser": 60.0}.get(agent.split("-")[0], 40.0) + 5.0 * index  # DS lost per unit of mask ratio
+  return base - cost * ratio - 3.0 * index + repeat
 
 
 class Fakes:
@@ -253,11 +254,21 @@ def test_the_report_tables_agree_with_numpy_on_the_records(tmp_path):
   ds = np.mean([_ds("maskfuser", 0.5, i, k) for i in range(ROUTES) for k in range(2)])
   assert f"| maskfuser |  | 2 | 0.5 | {ds:.1f} | 0.0 |" in text
   # transfuser minus maskfuser, paired over the 4 routes, 2 seeds each (identical, so the seed level adds nothing)
-  per_route = lambda a: np.array([np.mean([_ds(a, 0.0, i, k) for k in range(2)]) for i in range(ROUTES)])
-  ci = stats.paired_difference_ci(per_route("maskfuser"), per_route("transfuser"))
+  per_route_at = lambda a, r: np.array([np.mean([_ds(a, r, i, k) for k in range(2)]) for i in range(ROUTES)])
+  ci = stats.paired_difference_ci(per_route_at("maskfuser", 0.0), per_route_at("transfuser", 0.0))
   assert f"| transfuser | 0 | 2 / 2 | {ci.mean:+.1f} | [{ci.low:+.1f}, {ci.high:+.1f}] | 4 |" in text
   assert "| expert |  | 1 | 0 |" in text and "## Damage `token`" in text
   assert "| transfuser |" not in text.split("## Damage `token`")[1].split("### Paired")[0]  # no token row for it
+  # what damage costs: each seed's per-route DS at 0.5 minus at 0, then transfuser's change minus maskfuser's
+  change = lambda a: per_route_at(a, 0.5) - per_route_at(a, 0.0)
+  ci = stats.mean_ci(change("maskfuser"))
+  kept = 100 * per_route_at("maskfuser", 0.5).mean() / per_route_at("maskfuser", 0.0).mean()
+  assert ci.mean == pytest.approx(-0.5 * (40 + 5 * 1.5)) and ci.low < ci.mean < ci.high
+  assert f"| maskfuser | 2 | 0.5 | {per_route_at('maskfuser', 0.0).mean():.1f} | {ds:.1f} | {ci.mean:+.1f} | " \
+         f"[{ci.low:+.1f}, {ci.high:+.1f}] | {kept:.0f} % |" in text
+  ci = stats.paired_difference_ci(change("maskfuser"), change("transfuser"))
+  assert ci.mean == pytest.approx(-10.0)
+  assert f"| transfuser | 0.5 | 2 / 2 | {ci.mean:+.1f} | [{ci.low:+.1f}, {ci.high:+.1f}] | 4 |" in text
   assert "waypoint_l1_m" in text
   assert text.count("| 12.50 |") == 4  # the paper's DS beside ours: maskfuser at 2 ratios x 2 damage modes
   assert sorted(os.path.basename(p) for p in report["figures"]) == [
