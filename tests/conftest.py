@@ -84,6 +84,34 @@ def tiny_state(tiny_config):
 
 
 @pytest.fixture(scope="session")
+def host_params():
+  """host_params(abstract, seed=0) -> parameters for an abstract param tree (`jax.eval_shape` of a Flax `init`),
+  drawn with numpy: LeCun-normal kernels, unit scales, zero biases.
+
+  For tests that need some parameters of a network other than the tiny preset's (`tiny_state`): Flax's own
+  initialisers are traced by `eval_shape` but not compiled, and compiling them costs about as much as a forward
+  and backward pass (the pillar-encoder network's initialiser: 26 s in the suite).
+  """
+  import numpy as np
+
+  def draw_all(abstract, seed: int = 0):
+    rng = np.random.default_rng(seed)
+
+    def draw(path, leaf):
+      name = jax.tree_util.keystr(path[-1:])
+      if "scale" in name:
+        return np.ones(leaf.shape, leaf.dtype)
+      if "bias" in name or leaf.ndim < 2:
+        return np.zeros(leaf.shape, leaf.dtype)
+      fan_in = int(np.prod(leaf.shape[:-1]))
+      return (rng.standard_normal(leaf.shape) / np.sqrt(fan_in)).astype(leaf.dtype)
+
+    return jax.tree_util.tree_map_with_path(draw, abstract)
+
+  return draw_all
+
+
+@pytest.fixture(scope="session")
 def paper_config():
   from mfjax.configs import get_config
 

@@ -15,15 +15,8 @@ from mfjax.eval.sensing import route_damage, token_segments
 from mfjax.models import build_model
 from mfjax.sensors.damage import keep_from_noise
 from mfjax.synthetic import random_batch
-from mfjax.train.state import config_initialiser, example_inputs
 
 RATIO = 0.5
-
-
-def _init(config):
-  """Initial parameters of `config`'s network from the initialiser training runs (shared through the compile cache)."""
-  _, _, init, _ = config_initialiser(config)
-  return init(example_inputs(config), jax.random.key(1)).params
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +70,7 @@ def test_token_damage_is_refused_for_networks_without_tokens():
   ModelAgent(get_config("tiny", "transfuser"), damage="camera_drop").check_ratios([0.99])  # sensor modes apply
 
 
-def test_pillar_encoder_sees_lidar_damage():
+def test_pillar_encoder_sees_lidar_damage(host_params):
   """With lidar.encoder=pillars, blanked patches lose their points, and the waypoints change."""
   config = get_config("tiny", overrides=["lidar.encoder=pillars"])
   inputs, _ = random_batch(jax.random.key(0), config, 1)
@@ -87,7 +80,8 @@ def test_pillar_encoder_sees_lidar_damage():
   inputs = inputs.replace(lidar_points=jnp.asarray(points))
   inputs = inputs.replace(lidar_bev=jax.jit(bev_histogram, static_argnums=2)(inputs.lidar_points, inputs.lidar_valid,
                                                                             config.lidar))
-  params = _init(config)
+  model = build_model(config)
+  params = host_params(jax.eval_shape(lambda x: model.init(jax.random.key(1), x), inputs))
 
   @jax.jit
   def four(inputs, keys):
@@ -100,7 +94,7 @@ def test_pillar_encoder_sees_lidar_damage():
 
   stacked = four(inputs, jax.random.split(jax.random.key(3), 1))
   assert int(stacked.lidar_valid[1].sum()) < int(stacked.lidar_valid[0].sum()) and not stacked.lidar_valid[2].any()
-  waypoints = np.asarray(jax.jit(lambda p, x: build_model(config).apply(p, x)[0].waypoints)(params, stacked))
+  waypoints = np.asarray(jax.jit(lambda p, x: model.apply(p, x)[0].waypoints)(params, stacked))
   assert np.abs(waypoints[1] - waypoints[0]).max() > 1e-4  # patch_lidar reached the pillars
   assert np.abs(waypoints[2] - waypoints[0]).max() > 1e-4  # so did the empty LiDAR
   np.testing.assert_allclose(waypoints[3], waypoints[0], atol=1e-6)

@@ -13,7 +13,6 @@ from mfjax.layers import MaskedViT, MBTAttention, PositionSegmentEmbedding, stag
 from mfjax.models import MaskFuser
 from mfjax.objective import objective
 from mfjax.synthetic import random_batch, random_sensor_input
-from mfjax.train.state import config_initialiser, example_inputs
 from mfjax.types import SensorInput
 
 
@@ -65,12 +64,12 @@ def test_driving_mode_is_deterministic_and_needs_no_rng(tiny_config, tiny_batch,
   assert a.reconstruction_image is None
 
 
-def test_pillar_encoder_variant(tiny_config):
+def test_pillar_encoder_variant(host_params):
   config = get_config("tiny", overrides=["lidar.encoder=pillars"])
   inputs = random_sensor_input(jax.random.key(0), config, 2)
   model = MaskFuser(config)
-  _, _, init, _ = config_initialiser(config)  # the initialiser training runs (shared through the compile cache)
-  params = init(example_inputs(config), jax.random.key(1)).params
+  params = host_params(jax.eval_shape(lambda x: model.init({"params": jax.random.key(1), "masking": jax.random.key(2)},
+                                                           x, 0.5, True), inputs))
   pred, _ = jax.jit(model.apply)(params, inputs)
   assert np.all(np.isfinite(pred.waypoints))
   assert "pillars" in params["params"]["lidar_encoder"]

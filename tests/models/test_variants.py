@@ -218,29 +218,9 @@ def tiny_frames():
   return random_batch(jax.random.key(0), get_config("tiny"), 2)
 
 
-def host_params(abstract):
-  """Parameters for an abstract param tree, drawn with numpy: LeCun-normal kernels, unit scales, zero biases.
-
-  Flax's own initialisers are traced (jax.eval_shape of `init`) but not
-  compiled: compiling them costs as much as the forward and backward pass.
-  """
-  rng = np.random.default_rng(0)
-
-  def draw(path, leaf):
-    name = jax.tree_util.keystr(path[-1:])
-    if "scale" in name:
-      return np.ones(leaf.shape, leaf.dtype)
-    if "bias" in name or leaf.ndim < 2:
-      return np.zeros(leaf.shape, leaf.dtype)
-    fan_in = int(np.prod(leaf.shape[:-1]))
-    return (rng.standard_normal(leaf.shape) / np.sqrt(fan_in)).astype(leaf.dtype)
-
-  return jax.tree_util.tree_map_with_path(draw, abstract)
-
-
 @pytest.mark.slow(seconds=35)
 @pytest.mark.parametrize("variant", UNIQUE_VARIANTS)
-def test_variant_trains_one_step(variant, fast_compiles, tiny_frames):
+def test_variant_trains_one_step(variant, fast_compiles, tiny_frames, host_params):
   """Forward and backward through the training objective in one compile: finite, and both inputs reach the loss.
 
   The tiny preset with a 1-layer ViT (a test-sized config: every variant's

@@ -7,6 +7,7 @@ import sys
 
 import flax.serialization
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -14,15 +15,19 @@ from mfjax.checkpoints import EMBEDDED_MODEL, MODEL_FILES, load_driving_model, l
 from mfjax.configs import get_config
 from mfjax.models import MaskFuser
 from mfjax.synthetic import random_batch
-from mfjax.train import Checkpointer, create_train_state, make_optimizer
+from mfjax.train import Checkpointer, make_optimizer
 from mfjax.train.export import export_driving_model
+from mfjax.train.state import TrainState
 
 
-def test_a_saved_run_exports_to_a_driving_model_with_the_same_waypoints(tmp_path):
+def test_a_saved_run_exports_to_a_driving_model_with_the_same_waypoints(tmp_path, host_params):
   config = get_config("tiny", overrides=["model.early_fusion=plain", "model.late_fusion=cnn"])  # no MAE decoder at all
   model = MaskFuser(config)
   inputs = random_batch(jax.random.key(0), config, 2)[0]
-  state = create_train_state(model, make_optimizer(config.optimizer, 4), inputs, 0)
+  params = host_params(jax.eval_shape(lambda x: model.init(jax.random.key(0), x), inputs))  # no initialiser compile
+  optimizer = make_optimizer(config.optimizer, 4)
+  state = TrainState(params=params, opt_state=jax.jit(optimizer.init)(params), step=jnp.zeros((), jnp.int32),
+                     rng=jax.random.key_data(jax.random.key(0)))
   run = tmp_path / "run"
   checkpointer = Checkpointer(str(run), config)
   checkpointer.save(3, state, force=True)
