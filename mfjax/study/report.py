@@ -8,7 +8,8 @@ What it shows, per damage mode of the study:
   each seed's DS (every route and repeat), the std over seeds (n = seeds;
   "-" for one seed), and a 95 % interval from the two-level bootstrap of
   `mfjax.eval.stats.seeds_routes_mean_ci` (routes, then seeds). RC and IS
-  beside it.
+  beside it, and the paper's DS under the modes that read its masking
+  ratio (`PAPER_READINGS`).
 - **Differences** of every row from the study's `reference` row, paired over
   the shared routes: `seeds_routes_difference_ci`. With one seed per row an
   interval covers the route and traffic noise only, never the spread
@@ -41,6 +42,9 @@ from mfjax.study.spec import Study
 
 OPEN_LOOP_METRICS = ("waypoint_l1_m", "bev_miou", "semantics_miou", "depth_l1_m")  # mfjax.eval.open_loop's
 DS_RANGE = (0.0, 100.0)  # a driving score's range: the seed-spread correction is clipped to it
+# The damage modes that read the paper's Table II "masking ratio" (BUILD_NOTES "Damage modes": input patches or MAE
+# tokens); its DS are shown beside ours under these only (the paper has no camera-drop or LiDAR-drop scores).
+PAPER_READINGS = ("patch", "token")
 CURVE_TERMS = 6  # loss terms drawn per stage, in this order of preference
 _PREFERRED_TERMS = ("total", "waypoints", "reconstruction_image", "reconstruction_lidar", "bev", "semantics", "depth",
                     "detection_heatmap")
@@ -144,7 +148,7 @@ def driving_table(study: Study, records: Sequence[dict], mode: str) -> str:
         continue
       ds, rc, is_ = (_seed_means(recs, mode, ratio, k) for k in ("ds", "rc", "penalty"))
       ci = stats.seeds_routes_mean_ci(matrix, bounds=DS_RANGE)
-      paper = spec.paper_score(ratio)
+      paper = spec.paper_score(ratio) if mode in PAPER_READINGS else None
       lines.append(f"| {spec.name} | {spec.paper} | {len(ds)} | {ratio:g} | {ds.mean():.1f} | {_fmt_std(ds)} | "
                    f"[{ci.low:.1f}, {ci.high:.1f}] | {rc.mean():.1f} | {is_.mean():.3f} | "
                    + ("-" if paper is None else f"{paper:.2f}") + " |")

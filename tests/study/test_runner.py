@@ -271,6 +271,11 @@ def test_the_report_tables_agree_with_numpy_on_the_records(tmp_path):
   assert f"| transfuser | 0.5 | 2 / 2 | {ci.mean:+.1f} | [{ci.low:+.1f}, {ci.high:+.1f}] | 4 |" in text
   assert "waypoint_l1_m" in text
   assert text.count("| 12.50 |") == 4  # the paper's DS beside ours: maskfuser at 2 ratios x 2 damage modes
+  # ... and not under a sensor drop, a condition the paper has no score for
+  drops = _study(evaluation={"suite": "smoke", "world": "tiny", "repeats": 2, "mask_ratios": [0.0, 0.5],
+                             "damage": ["patch", "camera_drop"], "open_loop_frames": 8})
+  text = build_report(drops, _run_all(drops, tmp_path / "drops", Fakes()))["markdown"]
+  assert "## Damage `camera_drop`" in text and text.count("| 12.50 |") == 2
   assert sorted(os.path.basename(p) for p in report["figures"]) == [
       "ds_vs_ratio_patch.png", "ds_vs_ratio_token.png", "training_imitation.png", "training_pretrain.png"]
   assert all(os.path.getsize(p) > 10_000 for p in report["figures"])
