@@ -2,8 +2,8 @@
 
     record = run_cell(study, study.cell("maskfuser-s0"))    # -> results/<study>/maskfuser-s0.json
 
-A cell's work lives in `runs/study/<study>/<cell>/` (out of git): `pretrain/`
-and `imitation/` training runs, `closed_loop/agents/<agent>/` (one closed
+A cell's work lives in `runs/study/<study>/<cell>/` (out of git): `pretrain/`,
+`imitation/` (and `finetune/`) training runs, `closed_loop/agents/<agent>/` (one closed
 loop per damage mode) joined into `closed_loop/results.json`,
 `open_loop.json`, and `timing.json` (wall seconds per step of the cell,
 added to across resumes). Its record, `results/<study>/<cell>.json`, is
@@ -14,8 +14,8 @@ the open-loop metrics.
 
 Training is shared between cells with the same recipe: before a stage
 trains, the records under `results/` (every study's) are searched for one
-whose stage had the same config (and, for imitation, the same pretraining
-recipe; `recipe_keys`); when that cell's run directory holds the finished
+whose stage had the same config (and the same recipe of the stage it starts
+from; `recipe_keys`); when that cell's run directory holds the finished
 stage, this cell uses it as it is (read only) and its record names the
 source under `trained_in` (the choice is made once, on the cell's first
 start, and kept in `trained_in.json`). So the `damage`, `fusion` and `pretrain`
@@ -48,7 +48,7 @@ from typing import Optional
 
 from mfjax.exceptions import CellRecordError
 from mfjax.integrity import write_new_json
-from mfjax.study.spec import Cell, Study
+from mfjax.study.spec import STAGES, Cell, Study
 
 CELL_SCHEMA = 1
 RUNS_ROOT = os.path.join("runs", "study")
@@ -176,13 +176,13 @@ def stage_configs(study: Study, cell: Cell) -> dict[str, dict]:
 
 
 def recipe_keys(configs: dict[str, dict]) -> dict[str, str]:
-  """{stage: 16 hex digits} naming what a stage's training is: its config and, for imitation, the pretraining's key.
+  """{stage: 16 hex digits} naming what a stage's training is: its config and the key of the stage it starts from.
 
   Two stages with one key train the same network from the same start with the same data stream, so one run
   serves both (`find_trained`). `configs` is `stage_configs`' dict or a record's "configs".
   """
   keys, previous = {}, None
-  for stage in ("pretrain", "imitation"):
+  for stage in STAGES:
     if stage in configs:
       blob = json.dumps({"stage": stage, "config": configs[stage], "init": previous}, sort_keys=True)
       keys[stage] = previous = hashlib.sha256(blob.encode()).hexdigest()[:16]
@@ -267,12 +267,18 @@ def train_cell(study: Study, cell: Cell, directory: str, timing: _Timing, log: C
     resume = os.path.isdir(run_dir)
     log(f"{cell.name}: {stage}, {steps} steps" + (" (resuming)" if resume else ""))
     start = time.perf_counter()
+    init_from = {"imitation": runs.get("pretrain"), "finetune": runs.get("imitation")}.get(stage)
     try:
-      train_stage(config, stage, run_dir, resume=resume, init_from=runs.get("pretrain") if stage == "imitation" else None,
-                  progress=progress)
+      train_stage(config, "pretrain" if stage == "pretrain" else "imitation", run_dir, resume=resume,
+                  init_from=init_from, progress=progress)
     finally:
       timing.add(stage, time.perf_counter() - start)
   return runs
+
+
+def driving_run(runs: dict[str, str]) -> str:
+  """The run a trained cell drives with: its last stage's (finetune when it has one, else imitation)."""
+  return runs.get("finetune", runs["imitation"])
 
 
 def _trim_result(result: dict) -> dict:
@@ -307,7 +313,7 @@ def evaluate_cell(study: Study, cell: Cell, runs: dict[str, str], directory: str
     if load_model is None:
       from mfjax.checkpoints import load_model
     if cell.row.trained:
-      config, params, _ = load_model(runs["imitation"])
+      config, params, _ = load_model(driving_run(runs))
       agents = [model_agent(config, params, name=_agent_name(cell, d), damage=d)
                 for d in study.damage(cell.row)]
       for agent in agents:
@@ -358,7 +364,7 @@ def open_loop_cell(study: Study, cell: Cell, runs: dict[str, str], directory: st
     log(f"{cell.name}: open-loop proxy, {ev.open_loop_frames} frames")
     start = time.perf_counter()
     frames_dir = os.path.join(os.path.dirname(os.path.dirname(directory)), "_frames")  # runs/study/_frames
-    result = evaluate_run(runs["imitation"], ev.suite, ev.world, ev.open_loop_frames, list(ev.mask_ratios),
+    result = evaluate_run(driving_run(runs), ev.suite, ev.world, ev.open_loop_frames, list(ev.mask_ratios),
                           list(study.damage(cell.row)), cache_dir=frames_dir)
     write_new_json(path, result)
     timing.add("open_loop", time.perf_counter() - start)

@@ -38,7 +38,7 @@ import numpy as np
 
 from mfjax.eval import stats
 from mfjax.study.cell import read_record
-from mfjax.study.spec import Study
+from mfjax.study.spec import STAGES, Study
 
 OPEN_LOOP_METRICS = ("waypoint_l1_m", "bev_miou", "semantics_miou", "depth_l1_m")  # mfjax.eval.open_loop's
 DS_RANGE = (0.0, 100.0)  # a driving score's range: the seed-spread correction is clipped to it
@@ -65,7 +65,7 @@ def load_records(study: Study, results_root: str = "results") -> list[dict]:
   return records
 
 
-_RECIPE_ROW_FIELDS = ("variant", "pretrain", "set", "pretrain_set", "imitation_set")
+_RECIPE_ROW_FIELDS = ("variant", "pretrain", "set", "pretrain_set", "imitation_set", "finetune_steps", "finetune_set")
 
 
 def recipe_differences(study: Study, record: dict) -> list[str]:
@@ -74,13 +74,16 @@ def recipe_differences(study: Study, record: dict) -> list[str]:
   import dataclasses
   import json
 
+  from mfjax.study.spec import Row
+
   row = study.row(record["row"])
   spec = record["spec"]
+  defaults = {f.name: f.default for f in dataclasses.fields(Row)}  # a field a record predates had its default
   now = {"config": study.config, "budget": study.stage_steps(row), "set": list(study.set),
          "evaluation": json.loads(json.dumps(dataclasses.asdict(study.evaluation))),
          **{f"row.{k}": json.loads(json.dumps(getattr(row, k))) for k in _RECIPE_ROW_FIELDS}}
   then = {"config": spec["config"], "budget": spec["budget"], "set": spec["set"], "evaluation": spec["evaluation"],
-          **{f"row.{k}": spec["row"].get(k) for k in _RECIPE_ROW_FIELDS}}
+          **{f"row.{k}": spec["row"].get(k, json.loads(json.dumps(defaults[k]))) for k in _RECIPE_ROW_FIELDS}}
   return [f"{k}: {then[k]!r} -> {now[k]!r}" for k in now if then[k] != now[k]]
 
 
@@ -376,7 +379,7 @@ def build_report(study: Study, records: Sequence[dict], figures_dir: Optional[st
       figures.append(plot_ds_vs_ratio(study, records, mode, os.path.join(figures_dir, f"ds_vs_ratio_{mode}.png")))
       lines += [f"![DS vs mask ratio, {mode}](figures/ds_vs_ratio_{mode}.png)", ""]
   if figures_dir:
-    for stage in ("pretrain", "imitation"):
+    for stage in STAGES:
       fig = plot_training(study, records, stage, os.path.join(figures_dir, f"training_{stage}.png"))
       if fig:
         figures.append(fig)

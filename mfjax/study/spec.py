@@ -31,11 +31,17 @@ row), the training seeds, the evaluation, and its rows:
     pretrain = true                      # stage 1 before imitation
     imitation_set = []                   # overrides of the imitation stage only (also set, pretrain_set)
     seeds = [0]                          # optional: a subset of the study's seeds
+    finetune_steps = 0                   # optional: a third stage, imitation again from the imitation run
+    finetune_set = []                    # its overrides (after imitation_set), e.g. masked augmentation
 
 **The budget is the same for every row**: `pretrain_steps +
 imitation_steps` gradient steps. A row with `pretrain = false` spends all
 of them on imitation, so "with pretraining" and "without" compare at one
-total number of updates (BUILD_NOTES "Studies"). The `expert` row trains
+total number of updates (BUILD_NOTES "Studies"). A row with
+`finetune_steps > 0` then fine-tunes its imitation run for that many more
+updates (a fresh optimizer, the same seed): the paper's starred baselines,
+a trained model fine-tuned with masked augmentation, on top of the budget
+as in the paper. The `expert` row trains
 nothing and is evaluated once (it is privileged: no sensors, so no damage);
 a row without joint tokens skips the `token` damage mode.
 """
@@ -51,6 +57,7 @@ from mfjax.configs import ConfigError, VARIANTS
 from mfjax.exceptions import StudyError
 
 EXPERT = "expert"
+STAGES = ("pretrain", "imitation", "finetune")  # in training order; 'finetune' trains with the imitation objective
 STUDIES_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "studies")
 
 
@@ -67,6 +74,8 @@ class Row:
   imitation_set: tuple[str, ...] = ()
   seeds: Optional[tuple[int, ...]] = None  # None: the study's seeds (a subset of them)
   paper_ds: tuple[tuple[float, float], ...] = ()  # (mask ratio, the paper's DS on CARLA's LongSet6), for the report
+  finetune_steps: int = 0  # > 0: a 'finetune' stage after imitation, initialised from it (beyond the budget)
+  finetune_set: tuple[str, ...] = ()  # overrides of the finetune stage (after imitation_set)
 
   @property
   def trained(self) -> bool:
@@ -155,16 +164,21 @@ class Study:
     return tuple(d for d in self.evaluation.damage if d != "token" or tokens)
 
   def stage_steps(self, row: Row) -> dict[str, int]:
-    """{'pretrain': n, 'imitation': m} gradient steps of a row (a row without pretraining: all on imitation)."""
+    """{'pretrain': n, 'imitation': m[, 'finetune': k]} gradient steps of a row, in training order (a row without
+    pretraining spends the budget on imitation; fine-tuning comes on top)."""
     if not row.trained:
       return {}
-    if row.pretrain:
-      return {"pretrain": self.pretrain_steps, "imitation": self.imitation_steps}
-    return {"imitation": self.pretrain_steps + self.imitation_steps}
+    steps = ({"pretrain": self.pretrain_steps, "imitation": self.imitation_steps} if row.pretrain
+             else {"imitation": self.pretrain_steps + self.imitation_steps})
+    if row.finetune_steps > 0:
+      steps["finetune"] = row.finetune_steps
+    return steps
 
   def overrides(self, row: Row, stage: str, seed: int) -> list[str]:
-    """The dotted overrides of one stage of a cell: study, row, stage, then steps and seed."""
-    stage_set = row.pretrain_set if stage == "pretrain" else row.imitation_set
+    """The dotted overrides of one stage of a cell: study, row, stage (finetune: imitation's, then its own), then
+    steps and seed."""
+    stage_set = {"pretrain": row.pretrain_set, "imitation": row.imitation_set,
+                 "finetune": (*row.imitation_set, *row.finetune_set)}[stage]
     return [*self.set, *row.set, *stage_set, f"train.steps={self.stage_steps(row)[stage]}", f"train.seed={seed}"]
 
 
@@ -231,8 +245,12 @@ def validate(study: Study, where: str) -> None:
   check(ev.damage and not bad, f"evaluation.damage {bad or ev.damage} not in {DAMAGE_MODES}")
   check(isinstance(ev.open_loop_frames, int) and ev.open_loop_frames >= 0, "evaluation.open_loop_frames must be an int >= 0")
   for row in study.rows:
+    check(isinstance(row.finetune_steps, int) and row.finetune_steps >= 0,
+          f"row {row.name!r}: finetune_steps must be an int >= 0, got {row.finetune_steps!r}")
+    check(row.finetune_steps > 0 or not row.finetune_set, f"row {row.name!r}: finetune_set without finetune_steps")
     if not row.trained:
-      check(not (row.set or row.pretrain_set or row.imitation_set), f"row {row.name!r}: the expert takes no overrides")
+      check(not (row.set or row.pretrain_set or row.imitation_set or row.finetune_steps),
+            f"row {row.name!r}: the expert takes no overrides and no fine-tuning")
       continue
     check(row.variant in VARIANTS, f"row {row.name!r}: variant {row.variant!r} is not in VARIANTS or 'expert'")
     check(not row.pretrain or study.pretrain_steps > 0, f"row {row.name!r} pretrains but pretrain_steps is 0")

@@ -215,6 +215,33 @@ def test_a_stage_with_the_same_recipe_is_taken_from_another_studys_finished_cell
     run_cell(fifth, fifth.cell("maskfuser-s0"), runs, results, log=lambda m: None, hooks=fakes.hooks())
 
 
+def test_a_finetune_row_fine_tunes_its_imitation_run_and_drives_the_fine_tuned_model(tmp_path):
+  """TransFuser* as the paper builds it: a trained TransFuser (here lent by another study) fine-tuned with masked
+  augmentation; a killed fine-tuning resumes; the closed loop and the open-loop proxy load the fine-tuned run."""
+  runs, results = str(tmp_path / "runs"), str(tmp_path / "results")
+  fakes = Fakes()
+  plain = {"name": "transfuser", "variant": "transfuser", "pretrain": False}
+  first = _study(name="first", seeds=[0], rows=[plain], reference="")
+  run_cell(first, first.cell("transfuser-s0"), runs, results, log=lambda m: None, hooks=fakes.hooks())
+  second = _study(name="second", seeds=[0], reference="", rows=[
+      dict(plain, name="star", finetune_steps=4, finetune_set=["train.augment_mask_ratio=0.5"])])
+  killed = Fakes(fail_stage="imitation")  # the first stage this cell trains is the fine-tuning (imitation objective)
+  with pytest.raises(KeyboardInterrupt):
+    run_cell(second, second.cell("star-s0"), runs, results, log=lambda m: None, hooks=killed.hooks())
+  fakes.calls.clear()
+  record = run_cell(second, second.cell("star-s0"), runs, results, log=lambda m: None, hooks=fakes.hooks())
+  lent, mine = f"{runs}/first/transfuser-s0/imitation", f"{runs}/second/star-s0/finetune"
+  assert [c for c in killed.calls if c[0] == "train"] == [("train", "imitation", mine, False, lent, 4, 0)]
+  assert [c for c in fakes.calls if c[0] == "train"] == [("train", "imitation", mine, True, lent, 4, 0)]
+  assert record["trained_in"] == {"imitation": "first/transfuser-s0"} and record["spec"]["budget"] == {
+      "imitation": 10, "finetune": 4}
+  assert record["configs"]["imitation"]["train"]["augment_mask_ratio"] == 0.0
+  assert record["configs"]["finetune"]["train"]["augment_mask_ratio"] == 0.5
+  assert [row["step"] for row in record["training"]["finetune"]] == [2, 4]
+  assert ("load", mine) in fakes.calls and ("open_loop", mine, ("patch",)) in fakes.calls
+  assert ("load", lent) not in fakes.calls
+
+
 def test_a_corrupt_record_is_refused_and_kept_and_records_are_never_overwritten(tmp_path):
   study = _study(rows=[{"name": "expert", "variant": "expert"}], reference="")
   cell = study.cell("expert")
@@ -290,6 +317,16 @@ def test_records_made_with_another_recipe_are_refused_by_the_report(tmp_path):
   longer = _study(imitation_steps=7)
   with pytest.raises(ValueError, match="budget: .*'imitation': 6.* -> .*'imitation': 7"):
     load_records(longer, str(tmp_path / "results"))
+  # a record made before the row had its fine-tuning fields was made with their defaults
+  from mfjax.study.report import recipe_differences
+
+  record = read_record(record_path(study, study.cell("maskfuser-s0"), str(tmp_path / "results")))
+  for key in ("finetune_steps", "finetune_set"):
+    del record["spec"]["row"][key]
+  assert recipe_differences(study, record) == []
+  finetuned = _study(rows=[{"name": "expert", "variant": "expert"}, {"name": "maskfuser", "finetune_steps": 2},
+                           {"name": "transfuser", "variant": "transfuser", "pretrain": False}])
+  assert recipe_differences(finetuned, record)[-1:] == ["row.finetune_steps: 0 -> 2"]
   other_eval = _study(evaluation={"suite": "smoke", "world": "tiny", "repeats": 3, "mask_ratios": [0.0, 0.5],
                                   "damage": ["patch", "token"], "open_loop_frames": 8})
   with pytest.raises(ValueError, match="another recipe.*evaluation"):

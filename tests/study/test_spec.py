@@ -23,8 +23,8 @@ def test_every_committed_study_loads_and_spends_one_budget_on_every_row():
   assert {"main", "damage", "fusion", "pretrain", "smoke"} <= set(names)
   for name in names:
     study = load_study(name)
-    totals = {sum(study.stage_steps(r).values()) for r in study.rows if r.trained}
-    assert totals == {study.pretrain_steps + study.imitation_steps}, name
+    totals = {sum(v for k, v in study.stage_steps(r).items() if k != "finetune") for r in study.rows if r.trained}
+    assert totals == {study.pretrain_steps + study.imitation_steps}, name  # fine-tuning comes on top
     assert study.reference in [r.name for r in study.rows], name
     assert len({c.name for c in study.cells()}) == len(study.cells()), name
 
@@ -40,6 +40,12 @@ def test_cells_seeds_overrides_and_damage_per_row():
   assert study.damage(maskfuser) == ("patch", "token")
   assert study.damage(transfuser) == ("patch",)  # TransFuser has no joint tokens to mask
   assert study.damage(study.row("expert")) == ()
+  starred = parse_study(_minimal(rows=[{"name": "star", "variant": "transfuser", "pretrain": False, "finetune_steps": 3,
+                                        "imitation_set": ["train.log_every=2"],
+                                        "finetune_set": ["train.augment_mask_ratio=0.5"]}], reference="")).row("star")
+  assert study.stage_steps(starred) == {"imitation": 10, "finetune": 3}  # in training order, on top of the budget
+  assert study.overrides(starred, "finetune", 0) == ["train.log_every=2", "train.augment_mask_ratio=0.5",
+                                                     "train.steps=3", "train.seed=0"]
 
 
 @pytest.mark.parametrize("change, message", [
@@ -54,6 +60,10 @@ def test_cells_seeds_overrides_and_damage_per_row():
     ({"rows": [{"name": "a", "seeds": [7]}]}, "seeds \\(7,\\) must be a non-empty subset"),
     ({"rows": [{"name": "a"}, {"name": "a"}]}, "row names repeat"),
     ({"pretrain_steps": 0}, "pretrains but pretrain_steps is 0"),
+    ({"rows": [{"name": "a", "finetune_set": ["train.augment_mask_ratio=0.5"]}]}, "finetune_set without finetune_steps"),
+    ({"rows": [{"name": "a", "finetune_steps": -1}]}, "finetune_steps must be an int >= 0"),
+    ({"rows": [{"name": "a", "finetune_steps": 2, "finetune_set": ["train.nope=1"]}]}, "row 'a' finetune: "),
+    ({"rows": [{"name": "e", "variant": "expert", "finetune_steps": 2}]}, "no fine-tuning"),
 ])
 def test_a_bad_study_is_refused_naming_the_field(change, message):
   data = _minimal(**change)
