@@ -371,7 +371,9 @@ def build_report(study: Study, records: Sequence[dict], figures_dir: Optional[st
       lines += ["### What damage costs", "",
                 "Each row's DS at a mask ratio minus its DS at 0, paired over routes and seeds (the same trained "
                 f"model at both ratios), and the share of its score it keeps; below, that change minus "
-                f"{study.reference}'s, where above 0 means the row loses less.", "", kept, ""]
+                f"{study.reference}'s, where above 0 means the row loses less."
+                + (" Under a sensor drop, ratio 0 is the drop alone and r blanks the other sensor's patches."
+                   if mode.endswith("_drop") else ""), "", kept, ""]
     ol = open_loop_table(study, records, mode)
     if ol:
       lines += ["### Open-loop proxy", "", ol, ""]
