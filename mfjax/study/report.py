@@ -38,7 +38,7 @@ import numpy as np
 
 from mfjax.eval import stats
 from mfjax.study.cell import read_record
-from mfjax.study.spec import STAGES, Study
+from mfjax.study.spec import STAGES, Row, Study
 
 OPEN_LOOP_METRICS = ("waypoint_l1_m", "bev_miou", "semantics_miou", "depth_l1_m")  # mfjax.eval.open_loop's
 DS_RANGE = (0.0, 100.0)  # a driving score's range: the seed-spread correction is clipped to it
@@ -73,8 +73,6 @@ def recipe_differences(study: Study, record: dict) -> list[str]:
   now says otherwise than the record, as 'field: record -> now'."""
   import dataclasses
   import json
-
-  from mfjax.study.spec import Row
 
   row = study.row(record["row"])
   spec = record["spec"]
