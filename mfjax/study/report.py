@@ -31,7 +31,7 @@ from __future__ import annotations
 import glob
 import os
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Optional
 
 import numpy as np
@@ -163,17 +163,28 @@ def difference_table(study: Study, records: Sequence[dict], mode: str) -> str:
     return f"(no differences: the reference row {ref!r} has no results)"
   lines = [f"| row minus {ref} | mask ratio | seeds (row / {ref}) | DS difference | 95 % CI | routes |",
            "|---|---|---|---|---|---|"]
+  lines += _reference_differences(study, rows, lambda recs: _ratios(study, recs),
+                                  lambda recs, ratio: route_matrix(recs, mode, ratio), DS_RANGE)
+  return "\n".join(lines)
+
+
+def _reference_differences(study: Study, rows: dict[str, list[dict]], ratios_of: Callable, matrix: Callable,
+                           bounds: tuple[float, float]) -> list[str]:
+  """Table lines of each row's `matrix(records, ratio)` minus the reference row's, per ratio of `ratios_of(records)`:
+  the mean, the two-level interval (routes paired, seeds drawn per row) and the number of routes."""
+  ref = rows[study.reference]
+  lines = []
   for spec in study.rows:
-    if spec.name == ref or spec.name not in rows:
+    if spec.name == study.reference or spec.name not in rows:
       continue
-    for ratio in _ratios(study, rows[spec.name]):
-      a, b = route_matrix(rows[ref], mode, ratio), route_matrix(rows[spec.name], mode, ratio)
+    for ratio in ratios_of(rows[spec.name]):
+      a, b = matrix(ref, ratio), matrix(rows[spec.name], ratio)
       if a is None or b is None:
         continue
-      ci = stats.seeds_routes_difference_ci(a, b, bounds=DS_RANGE)
+      ci = stats.seeds_routes_difference_ci(a, b, bounds=bounds)
       lines.append(f"| {spec.name} | {ratio:g} | {len(b)} / {len(a)} | {ci.mean:+.1f} | [{ci.low:+.1f}, {ci.high:+.1f}] | "
                    f"{ci.n} |")
-  return "\n".join(lines)
+  return lines
 
 
 CHANGE_RANGE = (-100.0, 100.0)  # a difference of two driving scores' range
@@ -215,16 +226,8 @@ def damage_tables(study: Study, records: Sequence[dict], mode: str) -> Optional[
   if ref in rows:
     lines += ["", f"| row's change minus {ref}'s | mask ratio | seeds (row / {ref}) | difference | 95 % CI | routes |",
               "|---|---|---|---|---|---|"]
-    for spec in study.rows:
-      if spec.name == ref or spec.name not in rows or rows[spec.name][0]["seed"] is None:
-        continue
-      for ratio in ratios:
-        a, b = damage_change_matrix(rows[ref], mode, ratio), damage_change_matrix(rows[spec.name], mode, ratio)
-        if a is None or b is None:
-          continue
-        ci = stats.seeds_routes_difference_ci(a, b, bounds=CHANGE_RANGE)
-        lines.append(f"| {spec.name} | {ratio:g} | {len(b)} / {len(a)} | {ci.mean:+.1f} | "
-                     f"[{ci.low:+.1f}, {ci.high:+.1f}] | {ci.n} |")
+    lines += _reference_differences(study, rows, lambda recs: [] if recs[0]["seed"] is None else ratios,
+                                    lambda recs, ratio: damage_change_matrix(recs, mode, ratio), CHANGE_RANGE)
   return "\n".join(lines)
 
 
