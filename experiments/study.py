@@ -9,11 +9,14 @@
 
 A cell (row x seed) trains its stages (runs/study/<study>/<cell>/, out of
 git), evaluates them in closed loop and open loop, and writes
-results/<study>/<cell>.json, small enough to commit. Rerunning skips
-finished cells and finished steps of a cell, and resumes a killed training
-from its latest checkpoint. A stage whose recipe (config, and pretraining
-for imitation) matches a finished cell of any study is taken from that
-cell's run instead of trained again. See mfjax/study and BUILD_NOTES "Studies".
+results/<study>/<cell>.json, small enough to commit. Each finished stage's
+driving model and each finished damage mode's closed loop are kept in
+results/<study>/<cell>/ (commit it too): on a machine without the runs, the
+cell resumes from there. Rerunning skips finished cells and finished steps
+of a cell, and resumes a killed training from its latest checkpoint. A stage
+whose recipe (config, and pretraining for imitation) matches a finished cell
+of any study is taken from that cell's run or stored model instead of
+trained again. See mfjax/study and BUILD_NOTES "Studies".
 """
 
 from __future__ import annotations

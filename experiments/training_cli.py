@@ -61,7 +61,8 @@ def build_parser(stage: Stage, prog: Optional[str] = None) -> argparse.ArgumentP
   parser.add_argument("--out_dir", help="run directory (default runs/<config>_<variant>_<stage>)")
   parser.add_argument("--resume", action="store_true", help="continue the run in --out_dir from its latest checkpoint")
   if stage == "imitation":
-    parser.add_argument("--init_from", help="a pretraining run directory whose parameters start this run")
+    parser.add_argument("--init_from", help="a run directory (or an exported driving model) whose parameters start "
+                        "this run")
   parser.add_argument("--dataset", help="train on recorded shards in this directory instead of in-loop rollouts")
   parser.add_argument("--devices", type=_positive_int, help="devices on the 'data' axis (default all)")
   parser.add_argument("--no_progress", action="store_true", help="no progress bar")

@@ -272,6 +272,11 @@ def load_run(run_dir: str, step: Optional[int] = None) -> tuple[Config, Any, int
 # ----------------------------------------------------------------------------- exported models
 
 
+def is_exported_model(path: str) -> bool:
+  """Whether path is an exported driving model's directory (`mfjax.train.export`), not a training run."""
+  return os.path.isfile(os.path.join(path, "params.msgpack"))
+
+
 def load_driving_model(directory: str) -> tuple[Config, Any, dict]:
   """(config, params, meta) of an exported driving model, its files verified against sha256.json."""
   for name in MODEL_FILES:
@@ -293,7 +298,7 @@ def load_driving_model(directory: str) -> tuple[Config, Any, dict]:
 
 def load_model(path: str, step: Optional[int] = None) -> tuple[Config, Any, str]:
   """(config, params, label 'run@step') from an exported driving model or a training run directory."""
-  if os.path.exists(os.path.join(path, "params.msgpack")):
+  if is_exported_model(path):
     config, params, meta = load_driving_model(path)
     return config, params, f"{meta['source_run']}@{meta['step']}"
   if os.path.isdir(os.path.join(path, "checkpoints")):

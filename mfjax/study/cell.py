@@ -27,6 +27,21 @@ Resuming is step by step: a stage whose run holds its final checkpoint is
 skipped, a stage with fewer steps continues from its latest checkpoint
 (`train_stage(resume=True)`), an evaluation whose file exists is read back
 (the closed loop agent by agent).
+
+What a cell has done also goes, as it finishes, to its store beside the
+record, `results/<study>/<cell>/` (small enough to commit, so that it
+outlives the machine): each stage it trained, as an exported driving model
+(`mfjax.train.export`, about 2 MB at the `cpu` preset, checksummed, its
+training curve in meta.json; the pretraining's without the MAE decoder,
+which imitation never reads), and each finished closed-loop agent's result
+(`closed_loop/<agent>.json`). A cell whose run directory is gone, on
+another machine, takes its stages and finished agents from there instead of
+training and driving them again, and a stored stage lends itself to other
+cells' recipes like a run does. The store is written whole or not at all
+(a temporary directory renamed into place); a finished cell whose runs are
+still here and whose store lacks a stage has it stored when the runner
+passes it.
+
 A finished record is never rewritten, and a record that does not parse is
 refused, not trusted. `RUN/run.lock` on the cell directory keeps a second
 runner off a cell while one works on it.
@@ -40,6 +55,7 @@ import hashlib
 import json
 import os
 import platform
+import shutil
 import subprocess
 import time
 from collections.abc import Callable
@@ -47,7 +63,7 @@ from importlib import metadata
 from typing import Optional
 
 from mfjax.exceptions import CellRecordError
-from mfjax.integrity import write_new_json
+from mfjax.integrity import CHECKSUMS, write_new_json
 from mfjax.study.spec import STAGES, Cell, Study
 
 CELL_SCHEMA = 1
@@ -67,13 +83,15 @@ class Hooks:
   run_closed_loop(agents, suite, world, mask_ratios, repeats, out_dir, gif_routes, verbose=) as
   `mfjax.eval.report.run_closed_loop` (writes out_dir/results.json);
   open_loop(run_dir, suite, world, frames, mask_ratios, damage, cache_dir) -> {mode: {ratio: metrics}} as
-  `open_loop_run`.
+  `open_loop_run`;
+  export_model(run_dir, out_dir, extra=) as `mfjax.train.export.export_driving_model`.
   """
 
   train_stage: Optional[Callable] = None
   load_model: Optional[Callable] = None
   run_closed_loop: Optional[Callable] = None
   open_loop: Optional[Callable] = None
+  export_model: Optional[Callable] = None
 
 
 def cell_dir(study: Study, cell: Cell, runs_root: str = RUNS_ROOT) -> str:
@@ -82,6 +100,11 @@ def cell_dir(study: Study, cell: Cell, runs_root: str = RUNS_ROOT) -> str:
 
 def record_path(study: Study, cell: Cell, results_root: str = RESULTS_ROOT) -> str:
   return os.path.join(results_root, study.name, f"{cell.name}.json")
+
+
+def store_dir(study_name: str, cell_name: str, results_root: str = RESULTS_ROOT) -> str:
+  """results/<study>/<cell>/: what of a cell outlives its machine (its stages' driving models, finished agents)."""
+  return os.path.join(results_root, study_name, cell_name)
 
 
 def read_record(path: str) -> dict:
@@ -150,9 +173,12 @@ class _Timing:
 
 
 def _curve(run_dir: str) -> list[dict]:
-  """RUN/metrics.jsonl thinned to at most CURVE_POINTS rows (the last one kept)."""
+  """RUN/metrics.jsonl thinned to at most CURVE_POINTS rows (the last one kept); a stored model's is in its meta."""
+  from mfjax.checkpoints import is_exported_model
   from mfjax.train.metrics import read_metrics
 
+  if is_exported_model(run_dir):
+    return _read_json(os.path.join(run_dir, "meta.json")).get("curve", [])
   rows = read_metrics(os.path.join(run_dir, "metrics.jsonl"))
   if len(rows) > CURVE_POINTS:
     stride = -(-len(rows) // CURVE_POINTS)
@@ -161,10 +187,42 @@ def _curve(run_dir: str) -> list[dict]:
 
 
 def _stage_done(run_dir: str, steps: int) -> bool:
+  """Whether run_dir holds a stage trained for `steps`: a run's final checkpoint, or a whole stored model of it."""
   from mfjax.checkpoints import latest_complete_step
 
+  if os.path.isfile(os.path.join(run_dir, "params.msgpack")):
+    if not os.path.isfile(os.path.join(run_dir, CHECKSUMS)):  # written last: without it the model is not whole
+      return False
+    return _read_json(os.path.join(run_dir, "meta.json")).get("step", -1) >= steps
   step, _ = latest_complete_step(os.path.join(run_dir, "checkpoints"))
   return step is not None and step >= steps
+
+
+def store_stage(run_dir: str, out_dir: str, hooks: Optional[Hooks] = None) -> bool:
+  """Exports a finished stage's driving model with its training curve to out_dir (the cell's store), whole or not at all.
+
+  The model is written into a sibling temporary directory and renamed into place, so out_dir either holds every
+  file with its checksums or does not exist. An existing out_dir is kept as it is (False), even one that is not
+  whole, which is then never used (`_stage_done`).
+  """
+  export = hooks.export_model if hooks is not None and hooks.export_model is not None else None
+  if export is None:
+    from mfjax.train.export import export_driving_model as export
+  if os.path.exists(out_dir):
+    return False
+  partial = f"{out_dir}.partial-{os.getpid()}"
+  if os.path.exists(partial):
+    shutil.rmtree(partial)
+  os.makedirs(os.path.dirname(out_dir), exist_ok=True)
+  export(run_dir, partial, extra={"curve": _curve(run_dir)})
+  try:
+    os.rename(partial, out_dir)
+  except OSError:
+    if not os.path.isdir(out_dir):
+      raise
+    shutil.rmtree(partial)  # another process stored the same stage first
+    return False
+  return True
 
 
 def stage_configs(study: Study, cell: Cell) -> dict[str, dict]:
@@ -193,8 +251,9 @@ def find_trained(study: Study, cell: Cell, steps: dict[str, int], runs_root: str
                  results_root: str = RESULTS_ROOT) -> dict[str, tuple[str, str]]:
   """{stage: (run directory, "study/cell")}: finished runs of other cells' records with this cell's recipe per stage.
 
-  Records that do not parse are passed over here (their own cell refuses them); a match counts only when its run
-  directory under `runs_root` still holds the stage's final checkpoint.
+  Records that do not parse are passed over here (their own cell refuses them); a match counts only for a stage the
+  record's cell trained itself, and only when its run directory under `runs_root` still holds the stage's final
+  checkpoint or, failing that, the cell's store under `results_root` holds the stage's model (`store_stage`).
   """
   keys = recipe_keys(stage_configs(study, cell))
   found: dict[str, tuple[str, str]] = {}
@@ -207,9 +266,13 @@ def find_trained(study: Study, cell: Cell, steps: dict[str, int], runs_root: str
       continue
     theirs = recipe_keys(record["configs"])
     for stage, key in keys.items():
-      run_dir = os.path.join(runs_root, record["study"], record["cell"], stage)
-      if stage not in found and theirs.get(stage) == key and os.path.isdir(run_dir) and _stage_done(run_dir, steps[stage]):
-        found[stage] = (run_dir, f"{record['study']}/{record['cell']}")
+      if stage in found or theirs.get(stage) != key or stage in (record.get("trained_in") or {}):
+        continue
+      for run_dir in (os.path.join(runs_root, record["study"], record["cell"], stage),
+                      os.path.join(store_dir(record["study"], record["cell"], results_root), stage)):
+        if os.path.isdir(run_dir) and _stage_done(run_dir, steps[stage]):
+          found[stage] = (run_dir, f"{record['study']}/{record['cell']}")
+          break
   return found
 
 
@@ -241,11 +304,13 @@ def lent_runs(study: Study, cell: Cell, runs_root: str = RUNS_ROOT, results_root
 
 
 def train_cell(study: Study, cell: Cell, directory: str, timing: _Timing, log: Callable[[str], None],
-               hooks: Hooks = Hooks(), progress: bool = False, trained: Optional[dict[str, tuple[str, str]]] = None
-               ) -> dict[str, str]:
-  """Trains the cell's stages (skipping finished ones); returns {stage: run directory}.
+               hooks: Hooks = Hooks(), progress: bool = False, trained: Optional[dict[str, tuple[str, str]]] = None,
+               store: Optional[str] = None) -> dict[str, str]:
+  """Trains the cell's stages (skipping finished ones); returns {stage: run directory or stored model}.
 
   trained: `find_trained`'s runs, used for each stage this cell has not started in its own directory.
+  store: the cell's `store_dir`; each stage the cell trains is kept there once finished (`store_stage`), and a
+  stage whose run directory is gone (a new machine) is taken from there instead of trained again.
   """
   from mfjax.configs import get_config
 
@@ -255,6 +320,11 @@ def train_cell(study: Study, cell: Cell, directory: str, timing: _Timing, log: C
   runs = {}
   for stage, steps in study.stage_steps(cell.row).items():
     run_dir = os.path.join(directory, stage)
+    stored = os.path.join(store, stage) if store is not None else None
+    if not os.path.isdir(run_dir) and stored is not None and _stage_done(stored, steps):
+      runs[stage] = stored
+      log(f"{cell.name}: {stage} from its stored model ({stored})")
+      continue
     if not os.path.isdir(run_dir) and stage in (trained or {}):
       runs[stage], source = trained[stage]
       log(f"{cell.name}: {stage} from {source} ({runs[stage]})")
@@ -262,17 +332,20 @@ def train_cell(study: Study, cell: Cell, directory: str, timing: _Timing, log: C
     runs[stage] = run_dir
     if os.path.isdir(run_dir) and _stage_done(run_dir, steps):
       log(f"{cell.name}: {stage} done ({steps} steps)")
-      continue
-    config = get_config(study.config, cell.row.variant, study.overrides(cell.row, stage, cell.seed))
-    resume = os.path.isdir(run_dir)
-    log(f"{cell.name}: {stage}, {steps} steps" + (" (resuming)" if resume else ""))
-    start = time.perf_counter()
-    init_from = {"imitation": runs.get("pretrain"), "finetune": runs.get("imitation")}.get(stage)
-    try:
-      train_stage(config, "pretrain" if stage == "pretrain" else "imitation", run_dir, resume=resume,
-                  init_from=init_from, progress=progress)
-    finally:
-      timing.add(stage, time.perf_counter() - start)
+    else:
+      config = get_config(study.config, cell.row.variant, study.overrides(cell.row, stage, cell.seed))
+      resume = os.path.isdir(run_dir)
+      log(f"{cell.name}: {stage}, {steps} steps" + (" (resuming)" if resume else ""))
+      start = time.perf_counter()
+      init_from = {"imitation": runs.get("pretrain"), "finetune": runs.get("imitation")}.get(stage)
+      try:
+        train_stage(config, "pretrain" if stage == "pretrain" else "imitation", run_dir, resume=resume,
+                    init_from=init_from, progress=progress)
+      finally:
+        timing.add(stage, time.perf_counter() - start)
+    if stored is not None:
+      log(f"{cell.name}: {stage} stored ({stored})" if store_stage(run_dir, stored, hooks) else
+          f"{cell.name}: {stage} not stored: {stored} exists" + ("" if _stage_done(stored, steps) else ", not whole"))
   return runs
 
 
@@ -293,13 +366,16 @@ def _agent_name(cell: Cell, damage: str) -> str:
 
 
 def evaluate_cell(study: Study, cell: Cell, runs: dict[str, str], directory: str, timing: _Timing,
-                  log: Callable[[str], None], hooks: Hooks = Hooks()) -> dict:
+                  log: Callable[[str], None], hooks: Hooks = Hooks(), store: Optional[str] = None) -> dict:
   """The closed loop of the cell (every damage mode of the study; the expert at ratio 0): {mode: result}.
 
   Each agent (one per damage mode) is evaluated into its own
   `closed_loop/agents/<agent>/results.json`, so a killed evaluation resumes
   at the first agent without results; when all have them, they are joined
-  into `closed_loop/results.json`, which is what later runs read.
+  into `closed_loop/results.json`, which is what later runs read. With
+  `store`, each finished agent's result (as the record keeps it) is also
+  written to `<store>/closed_loop/<agent>.json`, and read from there when
+  the run directory lacks it, so an evaluation resumes on another machine.
   """
   out_dir = os.path.join(directory, "closed_loop")
   path = os.path.join(out_dir, "results.json")
@@ -324,6 +400,11 @@ def evaluate_cell(study: Study, cell: Cell, runs: dict[str, str], directory: str
     for agent in agents:
       agent_dir = os.path.join(out_dir, "agents", agent.name)
       agent_path = os.path.join(agent_dir, "results.json")
+      stored = os.path.join(store, "closed_loop", f"{agent.name}.json") if store is not None else None
+      if not os.path.isfile(agent_path) and stored is not None and os.path.isfile(stored):
+        log(f"{cell.name}: closed loop of {agent.name} from {stored}")
+        joined[agent.name] = _read_json(stored)
+        continue
       if not os.path.isfile(agent_path):
         log(f"{cell.name}: closed loop of {agent.name}, {ev.suite} x {ev.repeats} repeats at {list(ev.mask_ratios)}")
         start = time.perf_counter()
@@ -331,6 +412,9 @@ def evaluate_cell(study: Study, cell: Cell, runs: dict[str, str], directory: str
                         verbose=False)
         timing.add("closed_loop", time.perf_counter() - start)
       joined[agent.name] = _read_json(agent_path)[agent.name]
+      if stored is not None and not os.path.exists(stored):
+        os.makedirs(os.path.dirname(stored), exist_ok=True)
+        write_new_json(stored, _trim_result(joined[agent.name]))
     write_new_json(path, joined)
   results = _read_json(path)
   if cell.row.trained:
@@ -392,6 +476,17 @@ def open_loop_run(run_dir: str, suite: str, world: str, num_frames: int, mask_ra
   return {mode: open_loop_metrics(config, params, frames, mask_ratios, damage=mode)["ratios"] for mode in damage}
 
 
+def _store_finished(study: Study, cell: Cell, record: dict, runs_root: str, results_root: str,
+                    log: Callable[[str], None], hooks: Hooks) -> None:
+  """Stores the models of a finished cell's own stages that its store lacks while their runs are still here."""
+  store = store_dir(study.name, cell.name, results_root)
+  for stage, steps in study.stage_steps(cell.row).items():
+    run_dir, stored = os.path.join(cell_dir(study, cell, runs_root), stage), os.path.join(store, stage)
+    if (stage not in (record.get("trained_in") or {}) and not os.path.exists(stored) and os.path.isdir(run_dir)
+        and _stage_done(run_dir, steps) and store_stage(run_dir, stored, hooks)):
+      log(f"{cell.name}: {stage} stored ({stored})")
+
+
 def run_cell(study: Study, cell: Cell, runs_root: str = RUNS_ROOT, results_root: str = RESULTS_ROOT,
              log: Callable[[str], None] = print, progress: bool = False, hooks: Hooks = Hooks()) -> dict:
   """Trains and evaluates one cell unless its record exists; returns its record (see the module docstring)."""
@@ -401,15 +496,17 @@ def run_cell(study: Study, cell: Cell, runs_root: str = RUNS_ROOT, results_root:
   if os.path.exists(path):
     record = read_record(path)
     log(f"{cell.name}: done ({path})")
+    _store_finished(study, cell, record, runs_root, results_root, log, hooks)
     return record
   directory = cell_dir(study, cell, runs_root)
   os.makedirs(directory, exist_ok=True)
   origin = provenance()  # the code as this cell starts (a checkout may move on while it runs)
   with RunLock(directory):
     timing = _Timing(directory)
+    store = store_dir(study.name, cell.name, results_root)
     trained = lent_runs(study, cell, runs_root, results_root, keep=True)
-    runs = train_cell(study, cell, directory, timing, log, hooks, progress, trained) if cell.row.trained else {}
-    closed = evaluate_cell(study, cell, runs, directory, timing, log, hooks)
+    runs = train_cell(study, cell, directory, timing, log, hooks, progress, trained, store) if cell.row.trained else {}
+    closed = evaluate_cell(study, cell, runs, directory, timing, log, hooks, store)
     open_ = open_loop_cell(study, cell, runs, directory, timing, log, hooks)
     configs = stage_configs(study, cell)
     record = {

@@ -33,7 +33,7 @@ Rules:
 
 Reading a run needs no training code: `mfjax.checkpoints` finds its steps,
 its config and its params (`load_run` for evaluation; `restore_params` here,
-for `--init_from`, calls its `read_params`). Both read only the params of the
+for `--init_from`, calls its `read_params`, or reads an exported driving model). Both read only the params of the
 `state` item (orbax's partial restore), so they also load runs whose
 optimizer state has another tree, which `--resume` refuses.
 """
@@ -48,10 +48,11 @@ import warnings
 from typing import Any, Optional
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
-from mfjax.checkpoints import (RUN_ITEM, checkpoint_steps, latest_complete_step, read_params,
-                               read_run_item, run_info, verify_step)
+from mfjax.checkpoints import (RUN_ITEM, checkpoint_steps, is_exported_model, latest_complete_step,
+                               load_driving_model, read_params, read_run_item, run_info, verify_step)
 from mfjax.configs import Config, config_differences, config_to_dict, upgrade_config_dict
 from mfjax.exceptions import CheckpointMismatchError
 from mfjax.integrity import write_checksums, write_json_atomic
@@ -203,22 +204,54 @@ def _abstract(tree: Any) -> Any:
   return jax.tree.map(ocp.utils.to_shape_dtype_struct, tree)
 
 
-def check_init_from(run_dir: str, config: Config, step: Optional[int] = None) -> None:
-  """Raises CheckpointMismatchError naming every camera/lidar/model field in which run_dir's network differs."""
-  saved, _, _ = run_info(run_dir, step)
+def _init_source_config(path: str, step: Optional[int] = None) -> Config:
+  """The config of an `--init_from` source: a training run's checkpoint, or an exported driving model's config.json."""
+  if is_exported_model(path):
+    return load_driving_model(path)[0]
+  return run_info(path, step)[0]
+
+
+def check_init_from(path: str, config: Config, step: Optional[int] = None) -> None:
+  """Raises CheckpointMismatchError naming every camera/lidar/model field in which path's network differs.
+
+  path: a training run directory or an exported driving model (`mfjax.train.export`).
+  """
+  saved = _init_source_config(path, step)
   changed = config_differences(config_to_dict(saved), config_to_dict(config), MODEL_SECTIONS)
   if changed:
     raise CheckpointMismatchError(
-        f"--init_from {run_dir}: its network differs from this run's in: {'; '.join(changed)} (saved -> this run)")
+        f"--init_from {path}: its network differs from this run's in: {'; '.join(changed)} (saved -> this run)")
 
 
-def restore_params(run_dir: str, abstract_params: Any, step: Optional[int] = None, config: Optional[Config] = None) -> Any:
-  """Params of a saved run (for `--init_from`), restored into the structure of `abstract_params`.
+def restore_params(path: str, params: Any, step: Optional[int] = None, config: Optional[Config] = None) -> Any:
+  """Params of a saved run or exported model (for `--init_from`), in the structure of `params`.
 
-  With `config`, the saved run must have the same camera, lidar and model
-  fields (CheckpointMismatchError naming those that differ) instead of a
-  parameter-tree mismatch.
+  A training run's params are read into the structure, shapes and dtypes of
+  `params` (which may be abstract). An exported driving model holds only the
+  driving forward pass's subtree: its leaves replace those of `params`
+  (concrete: the freshly initialised state's), and the rest, the MAE decoder
+  and reconstruction heads, keep their values in `params`. Imitation never
+  reads those, so imitation from a run and from its exported model train the
+  same driving weights. With `config`, the source must have the same camera,
+  lidar and model fields (CheckpointMismatchError naming those that differ)
+  instead of a parameter-tree mismatch.
   """
   if config is not None:
-    check_init_from(run_dir, config, step)
-  return read_params(run_dir, abstract_params, step)[0]
+    check_init_from(path, config, step)
+  if not is_exported_model(path):
+    return read_params(path, params, step)[0]
+  saved = load_driving_model(path)[1]
+
+  def merge(tree, new, where):
+    if not hasattr(tree, "keys"):
+      if tuple(np.shape(new)) != tuple(tree.shape) or np.asarray(new).dtype != tree.dtype:
+        raise CheckpointMismatchError(f"--init_from {path}: param {where} is {np.asarray(new).dtype}"
+                                      f"{list(np.shape(new))}, this run's is {tree.dtype}{list(tree.shape)}")
+      return jax.device_put(np.asarray(new), tree.sharding) if hasattr(tree, "sharding") else np.asarray(new)
+    unknown = [k for k in new if k not in tree]
+    if unknown:
+      raise CheckpointMismatchError(f"--init_from {path}: params {', '.join(f'{where}/{k}' for k in unknown)} "
+                                    "are not in this run's network")
+    return {k: merge(tree[k], new[k], f"{where}/{k}") if k in new else tree[k] for k in tree}
+
+  return merge(params, saved, "")

@@ -26,8 +26,12 @@ from mfjax.configs import config_to_dict
 from mfjax.integrity import write_checksums
 
 
-def export_driving_model(run_dir: str, out_dir: str, step: int | None = None, note: str = "") -> str:
-  """Writes config.json, params.msgpack and meta.json of a run's (latest) checkpoint; never overwrites."""
+def export_driving_model(run_dir: str, out_dir: str, step: int | None = None, note: str = "",
+                         extra: dict | None = None) -> str:
+  """Writes config.json, params.msgpack and meta.json of a run's (latest) checkpoint; never overwrites.
+
+  extra: more JSON-able entries for meta.json (a study cell keeps its training curve there).
+  """
   if os.path.exists(os.path.join(out_dir, "params.msgpack")):
     raise FileExistsError(f"{out_dir} already holds an exported model")
   config, params, step = load_run(run_dir, step)
@@ -39,7 +43,7 @@ def export_driving_model(run_dir: str, out_dir: str, step: int | None = None, no
     json.dump(config_to_dict(config), f, indent=2)
   count = sum(x.size for x in jax.tree.leaves(params))
   meta = {"source_run": os.path.basename(os.path.abspath(run_dir)), "step": int(step), "parameters": int(count),
-          "note": note}
+          "note": note, **(extra or {})}
   with open(os.path.join(out_dir, "meta.json"), "w") as f:
     json.dump(meta, f, indent=2)
   write_checksums(out_dir, MODEL_FILES)

@@ -20,7 +20,8 @@ bar showing the loss and samples/s; checkpoints (orbax, async, last k) every
 `train.checkpoint_every` steps and at the end. `resume=True` continues from
 the latest one (in-loop runs also restore the envs, replay ring and rollout
 rng, so the resumed run ends where an uninterrupted one would);
-`init_from` starts from another run's parameters (pretraining -> imitation).
+`init_from` starts from another run's parameters (pretraining -> imitation),
+or from an exported driving model's (`restore_params`).
 `train_stage` is a run as the command line starts it (`experiments.pretrain`
 / `experiments.train`): argument checks before anything is written, the
 offline shards of `dataset` or the loop, then RUN/loss_curves.png.
@@ -50,6 +51,7 @@ from typing import Any, Literal, Optional
 import jax
 from tqdm.auto import tqdm
 
+from mfjax.checkpoints import is_exported_model
 from mfjax.configs import Config, TrainConfig
 from mfjax.exceptions import NonFiniteError, TrainingInterrupted
 from mfjax.train.checkpoint import Checkpointer, check_init_from, restore_params
@@ -242,8 +244,8 @@ def train_stage(config: Config, stage: Stage, run_dir: str, *, resume: bool = Fa
   """One training run as `experiments.pretrain` / `experiments.train` start it; returns (state, loss-curve PNG).
 
   Refuses, before anything is written or compiled, a `resume` of a missing
-  `run_dir`, an `init_from` without checkpoints/ (or of another network) and
-  a config field that cannot work (ConfigError, the world section's included); trains in the loop, or on the recorded shards
+  `run_dir`, an `init_from` that is neither a run with checkpoints/ nor an
+  exported model (or is of another network) and a config field that cannot work (ConfigError, the world section's included); trains in the loop, or on the recorded shards
   in `dataset` (`mfjax.train.dataset.ShardDataset`); then plots
   RUN/metrics.jsonl to RUN/loss_curves.png.
   """
@@ -251,8 +253,9 @@ def train_stage(config: Config, stage: Stage, run_dir: str, *, resume: bool = Fa
     raise FileNotFoundError(f"--resume: {run_dir} does not exist; drop --resume to start a new run there")
   config.validate()  # every section, the world's included
   if init_from is not None:
-    if not os.path.isdir(os.path.join(init_from, "checkpoints")):
-      raise FileNotFoundError(f"--init_from {init_from}: no checkpoints/ there (expected a training run directory)")
+    if not (os.path.isdir(os.path.join(init_from, "checkpoints")) or is_exported_model(init_from)):
+      raise FileNotFoundError(f"--init_from {init_from}: no checkpoints/ there (expected a training run directory "
+                              "or an exported driving model)")
     check_init_from(init_from, config)
   batch_fn = None
   if dataset is not None:

@@ -3,6 +3,7 @@ skipped or resumed, what is written, and what is refused."""
 
 import json
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ import pytest
 from mfjax.configs import get_config
 from mfjax.eval import stats
 from mfjax.study import CellRecordError, Hooks, build_report, parse_study, read_record, record_path, run_cell
-from mfjax.integrity import write_new_json
+from mfjax.integrity import write_checksums, write_new_json
 from mfjax.exceptions import RunLockedError
 
 ROUTES = 4
@@ -83,8 +84,18 @@ class Fakes:
     self.calls.append(("open_loop", run_dir, tuple(damage)))
     return {d: {str(float(r)): {"waypoint_l1_m": 1.0 + r} for r in ratios} for d in damage}
 
+  def export_model(self, run_dir, out_dir, extra=None):
+    """As export_driving_model: the model files, meta.json with the run's last step, sha256.json last."""
+    self.calls.append(("export", run_dir, out_dir))
+    step = max(int(s) for s in os.listdir(os.path.join(run_dir, "checkpoints")))
+    os.makedirs(out_dir)
+    for name, data in (("params.msgpack", run_dir), ("config.json", "{}"),
+                       ("meta.json", json.dumps({"source_run": run_dir, "step": step, **(extra or {})}))):
+      open(os.path.join(out_dir, name), "w").write(data)
+    write_checksums(out_dir, ("config.json", "params.msgpack", "meta.json"))
+
   def hooks(self):
-    return Hooks(self.train_stage, self.load_model, self.run_closed_loop, self.open_loop)
+    return Hooks(self.train_stage, self.load_model, self.run_closed_loop, self.open_loop, self.export_model)
 
 
 def _run_all(study, tmp_path, fakes):
@@ -155,12 +166,12 @@ def test_a_killed_evaluation_resumes_at_the_first_agent_without_results(tmp_path
   assert record["closed_loop"]["patch"]["routes"][0]["ds"] == _ds("maskfuser", 0.0, 0, 0)
 
   # A torn per-agent file is refused by name, not trusted.
-  other = _study(name="u", rows=[{"name": "maskfuser"}], seeds=[0])
-  torn = f"{runs}/u/maskfuser-s0/closed_loop/agents/maskfuser/results.json"
+  other = _study(name="u", rows=[{"name": "maskfuser"}], seeds=[1])  # no twin to lend from
+  torn = f"{runs}/u/maskfuser-s1/closed_loop/agents/maskfuser/results.json"
   os.makedirs(os.path.dirname(torn))
   open(torn, "w").write('{"maskfuser": {"su')
   with pytest.raises(CellRecordError, match="agents/maskfuser/results.json is not valid JSON"):
-    run_cell(other, other.cell("maskfuser-s0"), runs, results, log=lambda m: None, hooks=fakes.hooks())
+    run_cell(other, other.cell("maskfuser-s1"), runs, results, log=lambda m: None, hooks=fakes.hooks())
 
 
 def test_a_stage_with_the_same_recipe_is_taken_from_another_studys_finished_cell(tmp_path):
@@ -192,27 +203,80 @@ def test_a_stage_with_the_same_recipe_is_taken_from_another_studys_finished_cell
   assert json.load(open(f"{runs}/second/same-s0/trained_in.json"))["imitation"] == [f"{lent}/imitation",
                                                                                      "first/maskfuser-s0"]
 
-  # A stage the cell began itself is finished where it began; a lender whose run is gone lends nothing.
+  # A stage the cell began itself is finished where it began; a lender whose run is gone lends its stored model,
+  # and one with neither lends nothing.
   third = _study(name="third", seeds=[0], rows=[{"name": "maskfuser"}], reference="")
   os.makedirs(f"{runs}/third/maskfuser-s0/pretrain")
   fakes.calls.clear()
   run_cell(third, third.cell("maskfuser-s0"), runs, results, log=lambda m: None, hooks=fakes.hooks())
   assert [c[1:4] for c in fakes.calls if c[0] == "train"] == [
       ("pretrain", f"{runs}/third/maskfuser-s0/pretrain", True)]
-  import shutil
   shutil.rmtree(f"{runs}/third/maskfuser-s0/pretrain")
   shutil.rmtree(f"{runs}/second/same-s1")
   fourth = _study(name="fourth", seeds=[1], rows=[{"name": "maskfuser"}], reference="")
   fakes.calls.clear()
   record = run_cell(fourth, fourth.cell("maskfuser-s1"), runs, results, log=lambda m: None, hooks=fakes.hooks())
+  assert [c for c in fakes.calls if c[0] in ("train", "export")] == []
+  assert record["trained_in"] == {"pretrain": "second/same-s1", "imitation": "second/same-s1"}
+  assert ("load", f"{results}/second/same-s1/imitation") in fakes.calls
+  assert [row["step"] for row in record["training"]["imitation"]] == [3, 6]  # the curve stored with the model
+  shutil.rmtree(f"{results}/second/same-s1")
+  fifth = _study(name="fifth", seeds=[1], rows=[{"name": "maskfuser"}], reference="")
+  fakes.calls.clear()
+  record = run_cell(fifth, fifth.cell("maskfuser-s1"), runs, results, log=lambda m: None, hooks=fakes.hooks())
   assert [c[1] for c in fakes.calls if c[0] == "train"] == ["pretrain", "imitation"] and record["trained_in"] == {}
 
   # A killed cell that took its training from a run that is gone since is refused, not retrained under its results.
-  fifth = _study(name="fifth", seeds=[0], rows=[{"name": "maskfuser"}], reference="")
-  os.makedirs(f"{runs}/fifth/maskfuser-s0")
-  write_new_json(f"{runs}/fifth/maskfuser-s0/trained_in.json", {"imitation": [f"{runs}/gone/imitation", "gone/x-s0"]})
+  sixth = _study(name="sixth", seeds=[0], rows=[{"name": "maskfuser"}], reference="")
+  os.makedirs(f"{runs}/sixth/maskfuser-s0")
+  write_new_json(f"{runs}/sixth/maskfuser-s0/trained_in.json", {"imitation": [f"{runs}/gone/imitation", "gone/x-s0"]})
   with pytest.raises(CellRecordError, match="no longer hold"):
-    run_cell(fifth, fifth.cell("maskfuser-s0"), runs, results, log=lambda m: None, hooks=fakes.hooks())
+    run_cell(sixth, sixth.cell("maskfuser-s0"), runs, results, log=lambda m: None, hooks=fakes.hooks())
+
+
+def test_a_cell_resumes_on_a_new_machine_from_its_store(tmp_path):
+  """Each stage and each closed-loop agent the cell finishes is kept under results/ (its store): with runs/ gone,
+  the cell trains and drives only what is missing, from the stored models; a store that is not whole is not used."""
+  study = _study(rows=[{"name": "maskfuser"}], seeds=[0])
+  cell = study.cell("maskfuser-s0")
+  runs, results = str(tmp_path / "runs"), str(tmp_path / "results")
+  store = f"{results}/t/maskfuser-s0"
+  killed = Fakes(fail_stage="imitation")
+  with pytest.raises(KeyboardInterrupt):
+    run_cell(study, cell, runs, results, log=lambda m: None, hooks=killed.hooks())
+  assert os.listdir(store) == ["pretrain"] and os.path.isfile(f"{store}/pretrain/sha256.json")
+  shutil.rmtree(runs)  # another machine
+  killed = Fakes(fail_agent="maskfuser-token")
+  with pytest.raises(KeyboardInterrupt):
+    run_cell(study, cell, runs, results, log=lambda m: None, hooks=killed.hooks())
+  assert [c for c in killed.calls if c[0] == "train"] == [
+      ("train", "imitation", f"{runs}/t/maskfuser-s0/imitation", False, f"{store}/pretrain", 6, 0)]
+  assert sorted(os.listdir(f"{store}/closed_loop")) == ["maskfuser.json"]
+  shutil.rmtree(runs)
+  fakes = Fakes()
+  record = run_cell(study, cell, runs, results, log=lambda m: None, hooks=fakes.hooks())
+  assert [c for c in fakes.calls if c[0] in ("train", "export", "closed_loop")] == [
+      ("closed_loop", ("maskfuser-token",), (0.0, 0.5), 2)]
+  assert ("load", f"{store}/imitation") in fakes.calls and ("open_loop", f"{store}/imitation", ("patch", "token")) in fakes.calls
+  assert record["trained_in"] == {}
+  assert [row["step"] for row in record["training"]["pretrain"]] == [2, 4]
+  assert [row["step"] for row in record["training"]["imitation"]] == [3, 6]
+  assert record["closed_loop"]["patch"] == json.load(open(f"{store}/closed_loop/maskfuser.json"))
+  assert record["closed_loop"]["patch"]["routes"][0]["ds"] == _ds("maskfuser", 0.0, 0, 0)
+  assert sorted(os.listdir(f"{store}/closed_loop")) == ["maskfuser-token.json", "maskfuser.json"]
+
+  # A stage directory in the store without its checksums is neither used nor replaced: the cell trains the stage.
+  other = _study(name="u", rows=[{"name": "maskfuser"}], seeds=[1])  # no twin to lend from
+  torn = f"{results}/u/maskfuser-s1/pretrain"
+  os.makedirs(torn)
+  open(f"{torn}/params.msgpack", "w").write("x")
+  open(f"{torn}/meta.json", "w").write('{"step": 4}')
+  fakes = Fakes()
+  run_cell(other, other.cell("maskfuser-s1"), runs, results, log=lambda m: None, hooks=fakes.hooks())
+  assert [c[1:5] for c in fakes.calls if c[0] == "train"] == [
+      ("pretrain", f"{runs}/u/maskfuser-s1/pretrain", False, None),
+      ("imitation", f"{runs}/u/maskfuser-s1/imitation", False, f"{runs}/u/maskfuser-s1/pretrain")]
+  assert sorted(os.listdir(torn)) == ["meta.json", "params.msgpack"]
 
 
 def test_a_finetune_row_fine_tunes_its_imitation_run_and_drives_the_fine_tuned_model(tmp_path):

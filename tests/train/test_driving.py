@@ -13,12 +13,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mfjax.checkpoints import load_run
+from mfjax.checkpoints import driving_params, load_run
 from mfjax.configs import ConfigError, get_config
 from mfjax.models import MaskFuser
 from mfjax.train import program_config, read_metrics, run_training
 from experiments.training_cli import main
 from mfjax.train.driving import DrivingWorld
+from mfjax.train.export import export_driving_model
 from mfjax.train.loop import _programs
 from mfjax.train.parallel import data_mesh
 from mfjax.train.rollout import make_rollout
@@ -52,6 +53,16 @@ def test_pretrain_then_train_through_the_entry_points(tmp_path):
   rows = read_metrics(os.path.join(imi, "metrics.jsonl"))
   assert [r["step"] for r in rows] == [1, 2, 3, 4] and "reconstruction_image" not in rows[0]
   assert rows[0]["waypoints"] > 0
+
+  # From the pretraining's exported driving model (no MAE decoder: a study cell's store) imitation trains the same
+  # driving weights as from the run itself.
+  exported, imi_exported = str(tmp_path / "pre_exported"), str(tmp_path / "imi_exported")
+  export_driving_model(pre, exported, extra={"curve": [{"step": 4, "total": 1.5}]})
+  assert json.load(open(os.path.join(exported, "meta.json")))["curve"] == [{"step": 4, "total": 1.5}]
+  main("imitation", ["--config", "tiny", "--init_from", exported, "--out_dir", imi_exported, "--no_progress"])
+  config, from_run, _ = load_run(imi)
+  _, from_exported, _ = load_run(imi_exported)
+  assert _max_diff(driving_params(config, from_run), driving_params(config, from_exported)) == 0.0
 
   # A second pretraining run into the same directory refuses before touching anything.
   before = sorted(os.listdir(os.path.join(pre, "checkpoints")))
