@@ -292,7 +292,7 @@ def train_loop(source: Any, checkpointer: Checkpointer, writer: MetricsWriter, t
         bar.update(source.steps_per_call)
         log = _crossed(before, done, train.log_every) or done >= last
         save = _crossed(before, done, train.checkpoint_every) or done >= last
-        stop = stops.signum is not None and done < last  # a signal during the last step: the run is done anyway
+        stop = stops.signum is not None  # during the last step too: the run is saved whole, and its caller stops
         if not (log or save or stop):
           continue
         fetched, history = jax.device_get(history), []
@@ -319,6 +319,9 @@ def train_loop(source: Any, checkpointer: Checkpointer, writer: MetricsWriter, t
         if stop:
           checkpointer.wait()
           name = signal.Signals(stops.signum).name
+          if done >= last:
+            raise TrainingInterrupted(f"stopped by {name} after step {done}, the run's last: it is finished, its "
+                                      f"final checkpoint saved in {checkpointer.directory}", stops.signum)
           raise TrainingInterrupted(f"stopped by {name} after step {done}: checkpoint saved at step {done} in "
                                     f"{checkpointer.directory}; continue with --resume", stops.signum)
   finally:

@@ -99,6 +99,14 @@ def test_a_signal_finishes_the_step_saves_and_exits_with_its_code(tmp_path, trai
   assert signal.getsignal(signum) == before  # handlers restored
 
 
+def test_a_signal_during_the_last_step_saves_the_finished_run_and_still_stops_its_caller(tmp_path, train):
+  """A runner of several stages (the study runner) must not go on to the next stage after a SIGTERM."""
+  source = _Source(on_step=lambda step: step == train.steps and os.kill(os.getpid(), signal.SIGTERM))
+  with pytest.raises(TrainingInterrupted, match=f"stopped by SIGTERM after step {train.steps}, the run's last"):
+    _loop(tmp_path, train, source)
+  assert _steps(tmp_path)[-1] == 6 and (tmp_path / "checkpoints" / "6" / "sha256.json").exists()
+
+
 def test_a_second_ctrl_c_interrupts_at_once(tmp_path, train):
   def twice(step):
     if step == 1:
