@@ -72,18 +72,20 @@ def main(argv=None) -> int:
     import os
 
     from mfjax.study import CellRecordError
-    from mfjax.study.cell import lent_runs
+    from mfjax.study.cell import lent_runs, stored_progress
 
     for cell in cells:
       done = os.path.exists(record_path(study, cell, args.results_root))
-      print(f"{cell.name}: {'done' if done else 'to run'}")
+      stored, agents = ([], []) if done else stored_progress(study, cell, args.results_root)
+      print(f"{cell.name}: {'done' if done else 'to run'}"
+            + (f" (closed loop stored for {', '.join(agents)})" if agents else ""))
       try:
         lent = {} if done else lent_runs(study, cell, args.runs_root, args.results_root)
       except CellRecordError as error:
         print(f"  refused: {error}")
         continue
       for stage in study.stage_steps(cell.row):
-        source = f" (trained in {lent[stage][1]})" if stage in lent else ""
+        source = (" (stored)" if stage in stored else f" (trained in {lent[stage][1]})" if stage in lent else "")
         print(f"  {stage}: --config {study.config} --variant {cell.row.variant} --set "
               + " ".join(study.overrides(cell.row, stage, cell.seed)) + source)
     return 0

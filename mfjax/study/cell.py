@@ -225,6 +225,16 @@ def store_stage(run_dir: str, out_dir: str, hooks: Optional[Hooks] = None) -> bo
   return True
 
 
+def stored_progress(study: Study, cell: Cell, results_root: str = RESULTS_ROOT) -> tuple[list[str], list[str]]:
+  """(stages, closed-loop agents) the cell's store holds finished: what a new machine need not redo."""
+  store = store_dir(study.name, cell.name, results_root)
+  stages = [stage for stage, steps in study.stage_steps(cell.row).items()
+            if os.path.isdir(os.path.join(store, stage)) and _stage_done(os.path.join(store, stage), steps)]
+  agents_dir = os.path.join(store, "closed_loop")
+  agents = sorted(f[:-5] for f in os.listdir(agents_dir) if f.endswith(".json")) if os.path.isdir(agents_dir) else []
+  return stages, agents
+
+
 def stage_configs(study: Study, cell: Cell) -> dict[str, dict]:
   """{stage: the stage's full config as a dict (`config_to_dict`)}: what a record stores under "configs"."""
   from mfjax.configs import config_to_dict, get_config

@@ -395,3 +395,27 @@ def test_records_made_with_another_recipe_are_refused_by_the_report(tmp_path):
                                   "damage": ["patch", "token"], "open_loop_frames": 8})
   with pytest.raises(ValueError, match="another recipe.*evaluation"):
     load_records(other_eval, str(tmp_path / "results"))
+
+
+def test_dry_run_names_what_the_store_holds(tmp_path, capsys):
+  """`--dry_run` on a new machine: a stored stage and stored closed-loop agents are named, nothing is run."""
+  from experiments.study import main
+
+  results = tmp_path / "results"
+  store = results / "smoke" / "maskfuser-s0"
+  (store / "closed_loop").mkdir(parents=True)
+  Fakes().export_model(str(_fake_run(tmp_path / "run", 4)), str(store / "pretrain"))
+  write_new_json(str(store / "closed_loop" / "maskfuser.json"), {"summary": {}})
+  assert main(["smoke", "--dry_run", "--cells", "maskfuser-s0,maskfuser-s1", "--runs_root", str(tmp_path / "runs"),
+               "--results_root", str(results)]) == 0
+  lines = capsys.readouterr().out.splitlines()
+  assert lines[0] == "maskfuser-s0: to run (closed loop stored for maskfuser)"
+  assert lines[1].startswith("  pretrain: ") and lines[1].endswith(" (stored)")
+  assert lines[2].startswith("  imitation: ") and not lines[2].endswith(")")
+  assert lines[3] == "maskfuser-s1: to run" and not lines[4].endswith(")")
+  assert not (tmp_path / "runs").exists()
+
+
+def _fake_run(run_dir, step):
+  os.makedirs(os.path.join(run_dir, "checkpoints", str(step)))
+  return run_dir
