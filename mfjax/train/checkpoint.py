@@ -33,9 +33,10 @@ Rules:
 
 Reading a run needs no training code: `mfjax.checkpoints` finds its steps,
 its config and its params (`load_run` for evaluation; `restore_params` here,
-for `--init_from`, calls its `read_params`, or reads an exported driving model). Both read only the params of the
+for `--init_from`, calls its `read_params`). Both read only the params of the
 `state` item (orbax's partial restore), so they also load runs whose
-optimizer state has another tree, which `--resume` refuses.
+optimizer state has another tree, which `--resume` refuses. `--init_from`
+also takes an exported driving model (`mfjax.train.export`).
 """
 
 from __future__ import annotations
