@@ -31,7 +31,7 @@ skipped, a stage with fewer steps continues from its latest checkpoint
 What a cell has done also goes, as it finishes, to its store beside the
 record, `results/<study>/<cell>/` (small enough to commit, so that it
 outlives the machine): each stage it trained, as an exported driving model
-(`mfjax.train.export`, about 2 MB at the `cpu` preset, checksummed, its
+(`mfjax.train.export`, 2-3 MB at the `cpu` preset, checksummed, its
 training curve in meta.json; the pretraining's without the MAE decoder,
 which imitation never reads), and each finished closed-loop agent's result
 (`closed_loop/<agent>.json`). A cell whose run directory is gone, on
