@@ -198,12 +198,13 @@ def _stage_done(run_dir: str, steps: int) -> bool:
   return step is not None and step >= steps
 
 
-def store_stage(run_dir: str, out_dir: str, hooks: Optional[Hooks] = None) -> bool:
-  """Exports a finished stage's driving model with its training curve to out_dir (the cell's store), whole or not at all.
+def store_stage(run_dir: str, out_dir: str, recipe: str, hooks: Optional[Hooks] = None) -> bool:
+  """Exports a finished stage's driving model to out_dir (the cell's store), whole or not at all.
 
-  The model is written into a sibling temporary directory and renamed into place, so out_dir either holds every
-  file with its checksums or does not exist. An existing out_dir is kept as it is (False), even one that is not
-  whole, which is then never used (`_stage_done`).
+  meta.json gets the stage's training curve and its recipe key (`recipe_keys`), by which other cells find it
+  (`find_trained`). The model is written into a sibling temporary directory and renamed into place, so out_dir
+  either holds every file with its checksums or does not exist. An existing out_dir is kept as it is (False), even
+  one that is not whole, which is then never used (`_stage_done`).
   """
   export = hooks.export_model if hooks is not None and hooks.export_model is not None else None
   if export is None:
@@ -214,7 +215,7 @@ def store_stage(run_dir: str, out_dir: str, hooks: Optional[Hooks] = None) -> bo
   if os.path.exists(partial):
     shutil.rmtree(partial)
   os.makedirs(os.path.dirname(out_dir), exist_ok=True)
-  export(run_dir, partial, extra={"curve": _curve(run_dir)})
+  export(run_dir, partial, extra={"curve": _curve(run_dir), "recipe": recipe})
   try:
     os.rename(partial, out_dir)
   except OSError:
@@ -263,7 +264,8 @@ def find_trained(study: Study, cell: Cell, steps: dict[str, int], runs_root: str
 
   Records that do not parse are passed over here (their own cell refuses them); a match counts only for a stage the
   record's cell trained itself, and only when its run directory under `runs_root` still holds the stage's final
-  checkpoint or, failing that, the cell's store under `results_root` holds the stage's model (`store_stage`).
+  checkpoint or, failing that, the cell's store under `results_root` holds the stage's model (`store_stage`). Then
+  the stores of cells without a record are searched by the recipe key each stored stage names in its meta.json.
   """
   keys = recipe_keys(stage_configs(study, cell))
   found: dict[str, tuple[str, str]] = {}
@@ -283,6 +285,17 @@ def find_trained(study: Study, cell: Cell, steps: dict[str, int], runs_root: str
         if os.path.isdir(run_dir) and _stage_done(run_dir, steps[stage]):
           found[stage] = (run_dir, f"{record['study']}/{record['cell']}")
           break
+  # Stages stored by cells that have no record yet (still evaluating, or stopped on another machine).
+  for stage, key in keys.items():
+    for meta in sorted(glob.glob(os.path.join(results_root, "*", "*", stage, "meta.json"))):
+      stored = os.path.dirname(meta)
+      owner = os.path.relpath(os.path.dirname(stored), results_root).replace(os.sep, "/")
+      try:
+        if (stage not in found and owner != f"{study.name}/{cell.name}" and _stage_done(stored, steps[stage])
+            and _read_json(meta).get("recipe") == key):
+          found[stage] = (stored, owner)
+      except CellRecordError:  # a torn meta.json: not lent
+        continue
   return found
 
 
@@ -327,7 +340,7 @@ def train_cell(study: Study, cell: Cell, directory: str, timing: _Timing, log: C
   train_stage = hooks.train_stage
   if train_stage is None:
     from mfjax.train.loop import train_stage
-  runs = {}
+  runs, keys = {}, recipe_keys(stage_configs(study, cell))
   for stage, steps in study.stage_steps(cell.row).items():
     run_dir = os.path.join(directory, stage)
     stored = os.path.join(store, stage) if store is not None else None
@@ -354,7 +367,7 @@ def train_cell(study: Study, cell: Cell, directory: str, timing: _Timing, log: C
       finally:
         timing.add(stage, time.perf_counter() - start)
     if stored is not None:
-      log(f"{cell.name}: {stage} stored ({stored})" if store_stage(run_dir, stored, hooks) else
+      log(f"{cell.name}: {stage} stored ({stored})" if store_stage(run_dir, stored, keys[stage], hooks) else
           f"{cell.name}: {stage} not stored: {stored} exists" + ("" if _stage_done(stored, steps) else ", not whole"))
   return runs
 
@@ -489,11 +502,11 @@ def open_loop_run(run_dir: str, suite: str, world: str, num_frames: int, mask_ra
 def _store_finished(study: Study, cell: Cell, record: dict, runs_root: str, results_root: str,
                     log: Callable[[str], None], hooks: Hooks) -> None:
   """Stores the models of a finished cell's own stages that its store lacks while their runs are still here."""
-  store = store_dir(study.name, cell.name, results_root)
+  store, keys = store_dir(study.name, cell.name, results_root), recipe_keys(stage_configs(study, cell))
   for stage, steps in study.stage_steps(cell.row).items():
     run_dir, stored = os.path.join(cell_dir(study, cell, runs_root), stage), os.path.join(store, stage)
     if (stage not in (record.get("trained_in") or {}) and not os.path.exists(stored) and os.path.isdir(run_dir)
-        and _stage_done(run_dir, steps) and store_stage(run_dir, stored, hooks)):
+        and _stage_done(run_dir, steps) and store_stage(run_dir, stored, keys[stage], hooks)):
       log(f"{cell.name}: {stage} stored ({stored})")
 
 

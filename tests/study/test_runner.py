@@ -12,6 +12,7 @@ from mfjax.configs import get_config
 from mfjax.eval import stats
 from mfjax.study import CellRecordError, Hooks, build_report, parse_study, read_record, record_path, run_cell
 from mfjax.integrity import write_checksums, write_new_json
+from mfjax.study.cell import recipe_keys
 from mfjax.exceptions import RunLockedError
 
 ROUTES = 4
@@ -264,6 +265,27 @@ def test_a_cell_resumes_on_a_new_machine_from_its_store(tmp_path):
   assert record["closed_loop"]["patch"] == json.load(open(f"{store}/closed_loop/maskfuser.json"))
   assert record["closed_loop"]["patch"]["routes"][0]["ds"] == _ds("maskfuser", 0.0, 0, 0)
   assert sorted(os.listdir(f"{store}/closed_loop")) == ["maskfuser-token.json", "maskfuser.json"]
+
+  # Another study's cell with this recipe takes both stages from the store (here before the owner's record exists),
+  # by the recipe key in their meta.json; a stored stage that names no recipe is not lent.
+  assert json.load(open(f"{store}/imitation/meta.json"))["recipe"] == recipe_keys(record["configs"])["imitation"]
+  os.remove(record_path(study, cell, results))
+  twin = _study(name="twin", rows=[{"name": "maskfuser"}], seeds=[0])
+  fakes = Fakes()
+  record = run_cell(twin, twin.cell("maskfuser-s0"), runs, results, log=lambda m: None, hooks=fakes.hooks())
+  assert [c for c in fakes.calls if c[0] in ("train", "export")] == []
+  assert record["trained_in"] == {"pretrain": "t/maskfuser-s0", "imitation": "t/maskfuser-s0"}
+  assert ("load", f"{store}/imitation") in fakes.calls
+  meta = json.load(open(f"{store}/imitation/meta.json"))
+  del meta["recipe"]
+  open(f"{store}/imitation/meta.json", "w").write(json.dumps(meta))
+  other_twin = _study(name="twin2", rows=[{"name": "maskfuser"}], seeds=[0])
+  fakes = Fakes()
+  record = run_cell(other_twin, other_twin.cell("maskfuser-s0"), runs, results, log=lambda m: None,
+                    hooks=fakes.hooks())
+  assert [c[1:5] for c in fakes.calls if c[0] == "train"] == [
+      ("imitation", f"{runs}/twin2/maskfuser-s0/imitation", False, f"{store}/pretrain")]
+  assert record["trained_in"] == {"pretrain": "t/maskfuser-s0"}
 
   # A stage directory in the store without its checksums is neither used nor replaced: the cell trains the stage.
   other = _study(name="u", rows=[{"name": "maskfuser"}], seeds=[1])  # no twin to lend from
