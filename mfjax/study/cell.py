@@ -37,7 +37,8 @@ which imitation never reads), and each finished closed-loop agent's result
 (`closed_loop/<agent>.json`). A cell whose run directory is gone, on
 another machine, takes its stages and finished agents from there instead of
 training and driving them again, and a stored stage lends itself to other
-cells' recipes like a run does. The store is written whole or not at all
+cells with its recipe like a run does, before its owner's record exists
+too (meta.json names the stage's recipe key). The store is written whole or not at all
 (a temporary directory renamed into place); a finished cell whose runs are
 still here and whose store lacks a stage has it stored when the runner
 passes it.
