@@ -367,9 +367,11 @@ def train_cell(study: Study, cell: Cell, directory: str, timing: _Timing, log: C
                     init_from=init_from, progress=progress)
       finally:
         timing.add(stage, time.perf_counter() - start)
-    if stored is not None:
-      log(f"{cell.name}: {stage} stored ({stored})" if store_stage(run_dir, stored, keys[stage], hooks) else
-          f"{cell.name}: {stage} not stored: {stored} exists" + ("" if _stage_done(stored, steps) else ", not whole"))
+    if stored is not None and not os.path.exists(stored):
+      if store_stage(run_dir, stored, keys[stage], hooks):
+        log(f"{cell.name}: {stage} stored ({stored})")
+    elif stored is not None and not _stage_done(stored, steps):
+      log(f"{cell.name}: {stage} not stored: {stored} exists but is not whole (it is not used either)")
   return runs
 
 
