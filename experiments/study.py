@@ -14,9 +14,9 @@ driving model and each finished damage mode's closed loop are kept in
 results/<study>/<cell>/ (commit it too): on a machine without the runs, the
 cell resumes from there. Rerunning skips finished cells and finished steps
 of a cell, and resumes a killed training from its latest checkpoint. A stage
-whose recipe (config, and pretraining for imitation) matches a finished cell
-of any study is taken from that cell's run or stored model instead of
-trained again. See mfjax/study and BUILD_NOTES "Studies".
+whose recipe (config, and pretraining for imitation) matches a stage another
+cell of any study has finished is taken from that cell's run or stored model
+instead of trained again. See mfjax/study and BUILD_NOTES "Studies".
 """
 
 from __future__ import annotations

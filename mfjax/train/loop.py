@@ -245,9 +245,10 @@ def train_stage(config: Config, stage: Stage, run_dir: str, *, resume: bool = Fa
 
   Refuses, before anything is written or compiled, a `resume` of a missing
   `run_dir`, an `init_from` that is neither a run with checkpoints/ nor an
-  exported model (or is of another network) and a config field that cannot work (ConfigError, the world section's included); trains in the loop, or on the recorded shards
-  in `dataset` (`mfjax.train.dataset.ShardDataset`); then plots
-  RUN/metrics.jsonl to RUN/loss_curves.png.
+  exported model (or is of another network) and a config field that cannot
+  work (ConfigError, the world section's included); trains in the loop, or
+  on the recorded shards in `dataset` (`mfjax.train.dataset.ShardDataset`);
+  then plots RUN/metrics.jsonl to RUN/loss_curves.png.
   """
   if resume and not os.path.isdir(run_dir):
     raise FileNotFoundError(f"--resume: {run_dir} does not exist; drop --resume to start a new run there")
