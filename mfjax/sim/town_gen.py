@@ -105,26 +105,45 @@ def _road_network(config: WorldConfig, rng: np.random.Generator):
 
 def _paint_band(raster: np.ndarray, origin: np.ndarray, res: float, points: np.ndarray, half_width: float, value: int,
                 dash: float = 0.0) -> None:
-  """Sets cells within `half_width` of the polyline to `value`; `dash` > 0 paints dash-long dashes and gaps."""
-  cum = cumulative_length(points)
-  for i in range(len(points) - 1):
-    a, b = points[i], points[i + 1]
-    lo = (np.minimum(a, b) - half_width - origin) / res
-    hi = (np.maximum(a, b) + half_width - origin) / res
-    c0, r0 = np.maximum(np.floor(lo).astype(int), 0)
-    c1, r1 = np.minimum(np.ceil(hi).astype(int), [raster.shape[1], raster.shape[0]])
-    if c1 <= c0 or r1 <= r0:
+  """Sets cells within `half_width` of the polyline to `value`; `dash` > 0 paints dash-long dashes and gaps.
+
+  A cell (centre `origin + (index + 1/2) res`, metres, world frame) is
+  painted when some segment's test says so: its distance to the segment is
+  at most `half_width` (and, dashed, it lies in a dash along that segment).
+  Segments are tested in order, each over the cells of its box that no
+  earlier segment of this call painted: a painted cell stays painted
+  whatever later segments say, so skipping it changes nothing, and every
+  test that runs is the same arithmetic on the same numbers as testing the
+  whole box. Consecutive segments' boxes overlap almost entirely, so most
+  cells are tested once instead of once per overlapping segment.
+  """
+  a_all, b_all = points[:-1], points[1:]
+  lo = np.maximum(np.floor((np.minimum(a_all, b_all) - half_width - origin) / res).astype(int), 0)
+  hi = np.minimum(np.ceil((np.maximum(a_all, b_all) + half_width - origin) / res).astype(int),
+                  [raster.shape[1], raster.shape[0]])
+  live = np.flatnonzero((hi[:, 0] > lo[:, 0]) & (hi[:, 1] > lo[:, 1]))
+  if live.size == 0:
+    return
+  (c_min, r_min), (c_max, r_max) = lo[live].min(0), hi[live].max(0)
+  painted = np.zeros((r_max - r_min, c_max - c_min), bool)  # this call's cells, from (r_min, c_min)
+  cum = cumulative_length(points) if dash > 0 else None
+  for i in live:
+    (c0, r0), (c1, r1) = lo[i], hi[i]
+    rows, cols = np.nonzero(~painted[r0 - r_min:r1 - r_min, c0 - c_min:c1 - c_min])
+    if rows.size == 0:
       continue
-    xs = origin[0] + (np.arange(c0, c1) + 0.5) * res
-    ys = origin[1] + (np.arange(r0, r1) + 0.5) * res
-    px, py = np.meshgrid(xs, ys)
-    ab = b - a
-    t = np.clip(((px - a[0]) * ab[0] + (py - a[1]) * ab[1]) / max(ab @ ab, 1e-9), 0.0, 1.0)
-    mask = np.hypot(px - a[0] - t * ab[0], py - a[1] - t * ab[1]) <= half_width
+    rows, cols = rows + r0, cols + c0
+    a, ab = a_all[i], b_all[i] - a_all[i]
+    dx = origin[0] + (cols + 0.5) * res - a[0]
+    dy = origin[1] + (rows + 0.5) * res - a[1]
+    t = np.clip((dx * ab[0] + dy * ab[1]) / max(ab @ ab, 1e-9), 0.0, 1.0)
+    mask = np.hypot(dx - t * ab[0], dy - t * ab[1]) <= half_width
     if dash > 0:
       s = cum[i] + t * np.linalg.norm(ab)
       mask &= (s // dash) % 2 == 0
-    raster[r0:r1, c0:c1][mask] = value
+    rows, cols = rows[mask], cols[mask]
+    raster[rows, cols] = value
+    painted[rows - r_min, cols - c_min] = True
 
 
 def _paint_disc(raster, origin, res, center, radius, value) -> None:
@@ -138,12 +157,11 @@ def _box_footprint_free(raster, origin, res, center, yaw, half) -> bool:
   hi = np.ceil((center + r - origin) / res).astype(int)
   if lo.min() < 0 or hi[0] > raster.shape[1] or hi[1] > raster.shape[0]:
     return False
-  xs = origin[0] + (np.arange(lo[0], hi[0]) + 0.5) * res
-  ys = origin[1] + (np.arange(lo[1], hi[1]) + 0.5) * res
-  px, py = np.meshgrid(xs, ys)
+  dx = (origin[0] + (np.arange(lo[0], hi[0]) + 0.5) * res - center[0])[None, :]  # [1, W], as a meshgrid's rows
+  dy = (origin[1] + (np.arange(lo[1], hi[1]) + 0.5) * res - center[1])[:, None]  # [H, 1]
   c, s = np.cos(yaw), np.sin(yaw)
-  lx = c * (px - center[0]) + s * (py - center[1])
-  ly = -s * (px - center[0]) + c * (py - center[1])
+  lx = c * dx + s * dy
+  ly = -s * dx + c * dy
   inside = (np.abs(lx) <= half[0] + 1.0) & (np.abs(ly) <= half[1] + 1.0)
   return not np.any(raster[lo[1]:hi[1], lo[0]:hi[0]][inside] != 0)
 
