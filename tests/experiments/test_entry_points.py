@@ -47,6 +47,7 @@ HELP_MODULES = [
     "experiments.suite_report",
     "experiments.results_ci",
     "experiments.bench_gif",
+    "experiments.bench_towns",
     "experiments.flop_estimate",
     "experiments.evaluate_expert",
     "experiments.closed_loop",
