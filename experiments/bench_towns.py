@@ -1,11 +1,12 @@
 """Seconds to build a world preset's towns (`mfjax.sim.build_towns`, numpy on the host), per preset.
 
-    python -m experiments.bench_towns [--worlds tiny,cpu,paper] [--repeats 3]
+    python -m experiments.bench_towns [--world cpu] [--set world.grid_size=(5,5)] [--repeats 3]
 
 Every process that drives a world builds its towns once (closed-loop runs,
 study cells, training in the loop, each test worker): lanes, routes, the
 ground raster and the buildings. Each repeat clears `build_towns`' cache and
-builds all of a preset's towns again; the median is printed with the share
+builds all of the world's towns again (every world preset in turn when
+`--world` is not given); the median is printed with the share
 spent painting the ground raster (`town_gen._paint_band`, timed by a wrapper
 in the same runs) and a checksum of every town array, which must not change
 when the builder is made faster.
@@ -20,9 +21,11 @@ import time
 import jax
 import numpy as np
 
-from mfjax.configs.world import WORLD_PRESETS, get_world_config
+from mfjax.configs import Config, WorldConfig, evaluation_config
+from mfjax.configs.world import WORLD_PRESETS
 from mfjax.sim import town_gen
 
+from . import config_flags
 from .benchmarking import median
 
 
@@ -36,9 +39,8 @@ def towns_digest(towns) -> str:
   return digest.hexdigest()
 
 
-def bench_towns(world: str, repeats: int = 3) -> dict:
-  """{'build_s': [per repeat], 'paint_s': [per repeat], 'digest': sha256 of the towns} for a world preset."""
-  config = get_world_config(world)
+def bench_towns(config: WorldConfig, repeats: int = 3) -> dict:
+  """{'build_s': [per repeat], 'paint_s': [per repeat], 'digest': sha256 of the towns} for a world config."""
   paint = town_gen._paint_band
   spent = [0.0]
 
@@ -68,17 +70,17 @@ def bench_towns(world: str, repeats: int = 3) -> dict:
 
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--worlds", default="tiny,cpu,paper", help=f"comma-separated world presets ({', '.join(WORLD_PRESETS)})")
+  config_flags.add_world(parser, None)
+  config_flags.add_set(parser, "world.grid_size=(5,5)", "overrides of the world")
   parser.add_argument("--repeats", type=int, default=3)
   args = parser.parse_args(argv)
   if args.repeats < 1:
     parser.error("--repeats must be >= 1")
-  for world in args.worlds.split(","):
-    if world not in WORLD_PRESETS:
-      parser.error(f"--worlds: no world preset {world!r} (have {', '.join(WORLD_PRESETS)})")
+  for name in [args.world] if args.world else sorted(WORLD_PRESETS):
+    world = evaluation_config(Config(), name, args.set, sections=("world",)).world
     result = bench_towns(world, args.repeats)
     build, paint = median(result["build_s"]), median(result["paint_s"])
-    print(f"{world:>6}: {get_world_config(world).num_towns} towns in {build:.2f} s (median of {args.repeats}), "
+    print(f"{name:>6}: {world.num_towns} towns in {build:.2f} s (median of {args.repeats}), "
           f"{paint:.2f} s of it painting the raster ({100 * paint / build:.0f} %); towns sha256 {result['digest'][:16]}")
 
 
