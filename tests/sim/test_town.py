@@ -80,3 +80,43 @@ def test_paper_eval_towns_have_long_routes():
   for k in range(config.num_train_towns, config.num_towns):
     routes = build_town(config, k).routes
     assert routes.length[:6].min() >= 1000.0  # LongSet6-style: the longest routes, >= 1 km
+
+
+def _reference_paint_band(raster, origin, res, points, half_width, value, dash=0.0):
+  """The plain rule: every segment tests every cell of its box (a meshgrid), and paints the ones it covers."""
+  cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+  for i in range(len(points) - 1):
+    a, b = points[i], points[i + 1]
+    c0, r0 = np.maximum(np.floor((np.minimum(a, b) - half_width - origin) / res).astype(int), 0)
+    c1, r1 = np.minimum(np.ceil((np.maximum(a, b) + half_width - origin) / res).astype(int),
+                        [raster.shape[1], raster.shape[0]])
+    if c1 <= c0 or r1 <= r0:
+      continue
+    px, py = np.meshgrid(origin[0] + (np.arange(c0, c1) + 0.5) * res, origin[1] + (np.arange(r0, r1) + 0.5) * res)
+    ab = b - a
+    t = np.clip(((px - a[0]) * ab[0] + (py - a[1]) * ab[1]) / max(ab @ ab, 1e-9), 0.0, 1.0)
+    mask = np.hypot(px - a[0] - t * ab[0], py - a[1] - t * ab[1]) <= half_width
+    if dash > 0:
+      mask &= ((cum[i] + t * np.linalg.norm(ab)) // dash) % 2 == 0
+    raster[r0:r1, c0:c1][mask] = value
+
+
+@pytest.mark.parametrize("dash", [0.0, 3.0])
+def test_painted_bands_equal_the_per_segment_rule_cell_for_cell(dash):
+  """`_paint_band` skips cells an earlier segment painted; the raster must equal testing every segment's box."""
+  from mfjax.sim.town_gen import _paint_band
+
+  rng = np.random.default_rng(3)
+  origin, res = np.array([-4.0, -4.0]), 0.25
+  for trial in range(6):
+    base = rng.integers(0, 3, (160, 200)).astype(np.uint8)  # earlier classes under the band stay where not painted
+    ours, reference = base.copy(), base.copy()
+    # A wiggly polyline partly off the map (negative and too-large coordinates), with a repeated point.
+    steps = rng.normal(0.0, 1.5, (25, 2)) + np.array([1.2, 0.4])
+    points = np.cumsum(np.vstack([rng.uniform(-10.0, 30.0, (1, 2)), steps]), axis=0)
+    points[7] = points[6]
+    half_width = float(rng.uniform(0.1, 4.0))
+    _paint_band(ours, origin, res, points, half_width, 7, dash=dash)
+    _reference_paint_band(reference, origin, res, points, half_width, 7, dash=dash)
+    np.testing.assert_array_equal(ours, reference, err_msg=f"trial {trial}")
+    assert (ours == 7).sum() > 0
