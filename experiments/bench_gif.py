@@ -5,12 +5,17 @@
     python -m experiments.bench_gif --draw          # also: top-down frames of an expert drive, drawn two ways
 
 `--draw` drives the expert in the `cpu` world for 300 steps (one jitted
-scan) and draws every 4th state's top-down view (392 x 392 px) with one
-`mfjax.sim.render.TopDownView` updated in place, and with the axes cleared
-and, as frames were drawn before the view kept its artists, with the axes
-cleared, a new view built and one Line2D per stop line for every frame; it
-prints the median milliseconds per frame (wall and process CPU) and the
-share of pixels on which the two differ.
+scan) and draws every 4th state's top-down view (392 x 392 px) three ways:
+with one `mfjax.sim.render.TopDownView` updated in place and read with a
+`mfjax.sim.render.FrameGrabber` (only the view's artists redrawn), the same
+view with the whole figure redrawn each frame, and, as frames were drawn
+before the view kept its artists, with the axes cleared, a new view built
+and one Line2D per stop line for every frame. It prints the median
+milliseconds per frame (wall and process CPU) and the share of pixels on
+which each differs from the first. Then it writes that drive as a
+closed-loop route GIF (`mfjax.eval.gifs.write_route_gif`: the top-down
+view beside five sensor and prediction panels, 840 x 392 px; random
+panel contents), blitted and with the figure redrawn for every frame.
 
 `mfjax.sim.render.write_gif` gives every frame a 256-colour palette from
 Pillow's fast octree quantiser without dithering. This times it against
@@ -53,20 +58,27 @@ def median_cut_gif(path: str, frames, fps: float) -> None:
 
 
 def draw_frames(repeats: int) -> None:
-  """Median ms per top-down frame: one view updated in place vs cleared axes and a new view per frame."""
+  """Median ms per top-down frame: blitted, one view redrawn in full, cleared axes and a new view per frame."""
   import matplotlib.pyplot as plt
 
-  from mfjax.sim.render import TopDownView, expert_drive, figure_to_array
+  from mfjax.sim.render import FrameGrabber, TopDownView, expert_drive, figure_to_array
 
   env, worlds, waypoints = expert_drive("cpu", steps=300, stride=4)
 
-  def in_place(ax):
+  def blitted(fig, ax):
+    view = TopDownView(ax, env.towns, env.config, 40.0)
+    grabber = FrameGrabber(fig, view.dynamic)
+    for world, wp in zip(worlds, waypoints):
+      view.update(world, wp)
+      yield grabber.grab()
+
+  def in_place(fig, ax):
     view = TopDownView(ax, env.towns, env.config, 40.0)
     for world, wp in zip(worlds, waypoints):
       view.update(world, wp)
-      yield
+      yield figure_to_array(fig)
 
-  def rebuilt(ax):
+  def rebuilt(fig, ax):
     for world, wp in zip(worlds, waypoints):
       ax.cla()
       view = TopDownView(ax, env.towns, env.config, 40.0)
@@ -75,28 +87,61 @@ def draw_frames(repeats: int) -> None:
       for segment, colour in zip(view.stop_lines.get_segments(), view.stop_lines.get_colors()):
         ax.plot(segment[:, 0], segment[:, 1], color=colour, lw=2.5)
       view.stop_lines.remove()
-      yield
+      yield figure_to_array(fig)
 
+  ways = (("one view, blitted (FrameGrabber)", blitted), ("one view, the figure redrawn", in_place),
+          ("cleared axes, new artists, a line per stop line", rebuilt))
   pixels, rows = {}, []
-  for name, frames in (("one view, updated in place", in_place), ("cleared axes, new artists, a line per stop line", rebuilt)):
+  for name, frames in ways:
     walls, cpus = [], []
     for _ in range(repeats):
       fig, ax = plt.subplots(figsize=(5.6, 5.6), dpi=70)
-      wall, cpu, out = time.perf_counter(), time.process_time(), []
-      for _ in frames(ax):
-        out.append(figure_to_array(fig))
+      wall, cpu = time.perf_counter(), time.process_time()
+      out = list(frames(fig, ax))
       walls.append(time.perf_counter() - wall)
       cpus.append(time.process_time() - cpu)
       plt.close(fig)
     pixels[name] = out
-    rows.append(f"| {name} | {1000 * np.median(walls) / len(out):.1f} | {1000 * np.median(cpus) / len(out):.1f} |")
-  a, b = pixels.values()
-  differ = np.mean([np.mean(np.any(x != y, -1)) for x, y in zip(a, b)])
-  print(f"{len(worlds)} top-down frames of {a[0].shape[1]} x {a[0].shape[0]}, median of {repeats}; "
-        f"pixels that differ between the two: {100 * differ:.3f} %")
+    rows.append((name, 1000 * np.median(walls) / len(out), 1000 * np.median(cpus) / len(out)))
+  first = pixels[ways[0][0]]
+  route = _route_gif_ms(env, worlds, waypoints, repeats)
+  print(f"{len(worlds)} top-down frames of {first[0].shape[1]} x {first[0].shape[0]}, median of {repeats}")
+  print("| drawing | ms per frame (wall) | ms per frame (CPU) | pixels differing from the first |")
+  print("|---|---|---|---|")
+  for name, wall, cpu in rows:
+    differ = np.mean([np.mean(np.any(x != y, -1)) for x, y in zip(first, pixels[name])])
+    print(f"| {name} | {wall:.1f} | {cpu:.1f} | {100 * differ:.3f} % |")
+  print(f"\nthe same drive as a route GIF (write_route_gif, {len(worlds)} frames of 840 x 392), median of {repeats}")
   print("| drawing | ms per frame (wall) | ms per frame (CPU) |")
   print("|---|---|---|")
-  print("\n".join(rows))
+  for name, (wall, cpu) in route.items():
+    print(f"| {name} | {wall:.1f} | {cpu:.1f} |")
+
+
+def _route_gif_ms(env, worlds, waypoints, repeats: int) -> dict:
+  """{drawing: (wall, CPU) median ms per frame} of `write_route_gif` on the drive, blitted and redrawn."""
+  import jax
+
+  from mfjax.eval.gifs import write_route_gif
+
+  rng = np.random.default_rng(0)
+  steps = len(worlds)
+  recordings = {
+      "world": jax.tree.map(lambda *x: np.stack(x)[:, None], *worlds),  # [T, 1 slot, ...]
+      "outputs": {"image": rng.integers(0, 255, (steps, 1, 160, 704, 3), dtype=np.uint8),
+                  "lidar_bev": rng.random((steps, 1, 128, 128, 2), np.float32),
+                  "bev": rng.integers(0, 3, (steps, 1, 64, 64)), "semantics": rng.integers(0, 7, (steps, 1, 40, 176)),
+                  "depth": rng.random((steps, 1, 40, 176), np.float32), "waypoints": np.asarray(waypoints)[:, None]}}
+  out, path = {}, os.path.join(tempfile.mkdtemp(prefix="bench_gif_"), "route.gif")
+  for name, blit in (("blitted (FrameGrabber)", True), ("the figure redrawn", False)):
+    walls, cpus = [], []
+    for _ in range(repeats):
+      wall, cpu = time.perf_counter(), time.process_time()
+      frames = write_route_gif(path, recordings, 0, env.towns, env.config, title="bench", blit=blit)
+      walls.append(time.perf_counter() - wall)
+      cpus.append(time.process_time() - cpu)
+    out[name] = (1000 * np.median(walls) / frames, 1000 * np.median(cpus) / frames)
+  return out
 
 
 def main(argv=None) -> None:

@@ -23,7 +23,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from mfjax.sim import infractions as inf_lib  # noqa: E402
-from mfjax.sim.render import TopDownView, figure_to_array, write_gif  # noqa: E402
+from mfjax.sim.render import FrameGrabber, TopDownView, write_gif  # noqa: E402
 
 # unlabeled, vehicle, road, red light, pedestrian, lane marking, sidewalk
 SEMANTIC_COLOURS = np.array([[0, 0, 0], [0, 0, 142], [128, 64, 128], [250, 30, 30], [220, 20, 60], [157, 234, 50],
@@ -46,11 +46,13 @@ def frame_count(recordings: dict, slot: int) -> int:
 
 
 def write_route_gif(path: str, recordings: dict, slot: int, towns, world_config, title: str = "", fps: int = 4,
-                    view_m: float = 40.0) -> int:
+                    view_m: float = 40.0, blit: bool = True) -> int:
   """Writes the GIF of recorded slot `slot`; returns the number of frames.
 
   One figure and one set of artists serve every frame: the sensor panels'
-  images and the top-down view's artists are updated in place.
+  images and the top-down view's artists are updated in place, and only
+  they are redrawn (`FrameGrabber`; `blit=False` redraws the whole figure
+  for every frame, the same pixels, for comparisons).
   """
   outputs = recordings.get("outputs") or {}
   has_network = "image" in outputs
@@ -77,6 +79,7 @@ def write_route_gif(path: str, recordings: dict, slot: int, towns, world_config,
   else:
     fig, top = plt.subplots(figsize=(5.6, 5.6), dpi=70)
   view = TopDownView(top, towns, world_config, view_m)
+  grabber = FrameGrabber(fig, view.dynamic + (artists if has_network else []), blit)
   frames = []
   try:
     for t in range(frame_count(recordings, slot)):
@@ -87,7 +90,7 @@ def write_route_gif(path: str, recordings: dict, slot: int, towns, world_config,
           artist.set_data(image)
       view.update(world, waypoints, title=f"{title}  t={float(world.time):.1f}s  v={float(world.ego.speed):.1f}m/s  "
                                           f"RC={float(world.progress.completion):.1f}%")
-      frames.append(figure_to_array(fig))
+      frames.append(grabber.grab())
   finally:
     plt.close(fig)
   write_gif(path, frames, fps)

@@ -6,8 +6,9 @@ their light, the route and its target point, NPC vehicles (blue),
 pedestrians (orange) and the ego (red), optionally with the expert's
 waypoints. `view_m` crops a square around the ego. `TopDownView` is the same
 drawing kept on one axes and moved from state to state (for frames of a
-GIF). `save_gif` writes a list of states (one env, unbatched, numpy or jax
-leaves) to a GIF with Pillow.
+GIF). `FrameGrabber` reads a figure's pixels frame after frame, redrawing
+only the artists that change (matplotlib's blitting). `save_gif` writes a
+list of states (one env, unbatched, numpy or jax leaves) to a GIF with Pillow.
 """
 
 from __future__ import annotations
@@ -73,6 +74,12 @@ class TopDownView:
     ax.set_xticks([])
     ax.set_yticks([])
 
+  @property
+  def dynamic(self) -> list:
+    """The artists `update` changes, the axes title included (for `FrameGrabber`)."""
+    return [self.ground, self.statics, self.vehicles, self.pedestrians, self.ego, self.stop_lines, self.route,
+            self.target, self.waypoints, self.ax.title]
+
   def _set_town(self, k: int) -> None:
     towns = self.towns
     raster = np.asarray(towns.raster[k])
@@ -132,8 +139,11 @@ class TopDownView:
     else:
       self.waypoints.set_data([], [])
     if view_m is not None:
-      self.ax.set_xlim(ego_pos[0] - view_m, ego_pos[0] + view_m)
-      self.ax.set_ylim(ego_pos[1] - view_m, ego_pos[1] + view_m)
+      # The centre on a grid of 2^-20 m, so that both limits are exact in float64 and the span is 2 view_m to the
+      # bit: the equal-aspect axes then keeps its box from frame to frame (float32 limits moved it by ~1e-8).
+      centre = np.round(np.asarray(ego_pos, np.float64) * 2.0**20) / 2.0**20
+      self.ax.set_xlim(centre[0] - view_m, centre[0] + view_m)
+      self.ax.set_ylim(centre[1] - view_m, centre[1] + view_m)
     else:
       self.ax.set_xlim(extent[0], extent[1])
       self.ax.set_ylim(extent[2], extent[3])
@@ -156,6 +166,62 @@ def figure_to_array(fig) -> np.ndarray:
   return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
 
 
+class FrameGrabber:
+  """[H, W, 3] uint8 pixels of a figure drawn frame after frame, redrawing only what changes (blitting).
+
+  `dynamic` are the artists that may change between frames. The rest of the
+  figure (its background, the axes' backgrounds, titles and labels not in
+  `dynamic`) is drawn once and restored for each frame; then, axes by
+  axes, every child of an axes holding a dynamic artist that is not its
+  background patch, its `Axis` or a static text is drawn, in matplotlib's
+  order (zorder, then insertion): the dynamic artists and what lies above
+  them, such as the spines. Static artists must not overlap the dynamic
+  ones (axes without ticks, titles outside the axes), and must not change.
+  The figure is drawn in full again whenever an axes' position moves (a
+  fixed aspect with new limits of another shape).
+
+  The frames are the full redraws' pixel for pixel (`tests/sim/test_render.py`).
+  `blit=False` redraws the whole figure for every frame instead (`figure_to_array`;
+  for comparisons).
+  """
+
+  def __init__(self, fig, dynamic, blit: bool = True):
+    import matplotlib.axis
+    import matplotlib.text
+
+    self.fig, self.blit, self._background, self._positions = fig, blit, None, None
+    self._axes, self._layers = [], []
+    if not blit:
+      return
+    dynamic = list(dynamic)
+    self._axes = [ax for ax in fig.axes if any(a.axes is ax for a in dynamic)]
+    for ax in self._axes:
+      children = [a for a in ax.get_children() if a is not ax.patch and not isinstance(a, matplotlib.axis.Axis)
+                  and (not isinstance(a, matplotlib.text.Text) or any(a is d for d in dynamic))]
+      order = sorted(range(len(children)), key=lambda i: children[i].get_zorder())  # stable: insertion order
+      self._layers.append((ax, [children[i] for i in order]))
+      for artist in children:
+        artist.set_animated(True)  # skipped by the full draw of the background
+
+  def grab(self) -> np.ndarray:
+    """[H, W, 3] uint8 RGB pixels of the figure as it is now."""
+    if not self.blit:
+      return figure_to_array(self.fig)
+    canvas = self.fig.canvas
+    for ax in self._axes:
+      ax.apply_aspect()
+    positions = [ax.get_position().bounds for ax in self._axes]
+    if self._background is None or positions != self._positions:
+      canvas.draw()
+      self._background, self._positions = canvas.copy_from_bbox(self.fig.bbox), positions
+    else:
+      canvas.restore_region(self._background)
+    for ax, artists in self._layers:
+      for artist in artists:
+        ax.draw_artist(artist)
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+
 def write_gif(path: str, frames: Sequence[np.ndarray], fps: float) -> None:
   """Writes [H, W, 3] uint8 RGB frames as a looping GIF, `fps` frames per second.
 
@@ -175,11 +241,11 @@ def save_gif(path: str, towns: Town, worlds: Sequence[WorldState], config: World
   """Renders each state of `worlds` (one env) and writes a GIF to `path`."""
   fig, ax = plt.subplots(figsize=(5, 5), dpi=80)
   view = TopDownView(ax, towns, config, view_m)
-  frames = []
+  grabber, frames = FrameGrabber(fig, view.dynamic), []
   try:
     for i, world in enumerate(worlds):
       view.update(world, None if waypoints is None else waypoints[i])
-      frames.append(figure_to_array(fig))
+      frames.append(grabber.grab())
   finally:
     plt.close(fig)
   write_gif(path, frames, fps)
