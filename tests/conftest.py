@@ -1,4 +1,4 @@
-"""Shared test setup: XLA CPU compile flags, strict rank promotion, a compilation cache, tiny configs.
+"""Shared test setup: a bytecode cache, XLA CPU compile flags, strict rank promotion, a compilation cache, tiny configs.
 
 The suite is dominated by XLA CPU compiles of small programs, so tests run
 with XLA's cheapest backend settings (`TEST_XLA_FLAGS`: XLA CPU's older
@@ -9,7 +9,20 @@ subprocess tests get them from the `subprocess_env` fixture.
 """
 
 import os
+import sys
 import tempfile
+
+# Where the environment turns Python's bytecode cache off (PYTHONDONTWRITEBYTECODE, as this project's machines do),
+# the suite keeps one anyway, outside the source trees (a mirror of their paths under the temporary directory). Else
+# every process of a run (pytest, its workers, the subprocess tests; each writes nothing with the install's
+# --no-compile) compiles jax, flax, brax, matplotlib and mfjax from source on import: 8.8 s of CPU against 3.8 s
+# from the cache (BUILD_NOTES "Test suite speed"). The environment is passed on to the workers and subprocesses.
+# Python checks each cached file against its source's size and time, so a stale one is compiled again.
+if sys.dont_write_bytecode:
+  sys.pycache_prefix = sys.pycache_prefix or os.path.join(tempfile.gettempdir(), "mfjax_pycache")
+  sys.dont_write_bytecode = False
+  os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
+  os.environ["PYTHONPYCACHEPREFIX"] = sys.pycache_prefix
 
 # The MLIR fusion emitters spend much of a compile uniquing MLIR attributes: the tiny imitation update compiled in
 # 44.6 s with them and 10.2 s without, and ran in 251 against 225 ms (`python -m experiments.bench_compile_flags`).
