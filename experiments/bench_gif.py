@@ -2,7 +2,7 @@
 
     python -m experiments.bench_gif                 # 76 frames of 840 x 392, 3 repeats
     python -m experiments.bench_gif --frames 200 --repeats 5
-    python -m experiments.bench_gif --draw          # also: top-down frames of an expert drive, drawn two ways
+    python -m experiments.bench_gif --draw          # also: frames of an expert drive, drawn three ways, and as a route GIF
 
 `--draw` drives the expert in the `cpu` world for 300 steps (one jitted
 scan) and draws every 4th state's top-down view (392 x 392 px) three ways:
