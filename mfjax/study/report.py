@@ -134,14 +134,24 @@ def _seed_means(records: Sequence[dict], mode: str, ratio: float, key: str) -> n
   return np.asarray(vals, np.float64)
 
 
+def _per_seed(records: Sequence[dict], mode: str, ratio: float) -> str:
+  """Each seed's DS, "s0 82.8, s1 62.2" (records without a seed, the expert's: "-")."""
+  scored = [r for r in records if (_modes(r, mode) or {}).get("summary", {}).get(str(float(ratio))) is not None]
+  if not scored or scored[0]["seed"] is None:
+    return "-"
+  ds = _seed_means(scored, mode, ratio, "ds")
+  return ", ".join(f"s{r['seed']} {v:.1f}" for r, v in sorted(zip(scored, ds), key=lambda p: p[0]["seed"]))
+
+
 def driving_table(study: Study, records: Sequence[dict], mode: str) -> str:
   rows = _by_row(records)
-  lines = ["| row | paper | seeds | mask ratio | DS mean | DS std (seeds) | DS 95 % CI | RC | IS | paper's DS (CARLA) |",
-           "|---|---|---|---|---|---|---|---|---|---|"]
+  lines = ["| row | paper | seeds | mask ratio | DS mean | DS std (seeds) | DS per seed | DS 95 % CI | RC | IS | "
+           "paper's DS (CARLA) |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
   for spec in study.rows:
     recs = rows.get(spec.name, [])
     if not recs:
-      lines.append(f"| {spec.name} | {spec.paper} | 0 | - | not run | | | | | |")
+      lines.append(f"| {spec.name} | {spec.paper} | 0 | - | not run | | | | | | |")
       continue
     for ratio in _ratios(study, recs):
       matrix = route_matrix(recs, mode, ratio)
@@ -151,7 +161,7 @@ def driving_table(study: Study, records: Sequence[dict], mode: str) -> str:
       ci = stats.seeds_routes_mean_ci(matrix, bounds=DS_RANGE)
       paper = spec.paper_score(ratio) if mode in PAPER_READINGS else None
       lines.append(f"| {spec.name} | {spec.paper} | {len(ds)} | {ratio:g} | {ds.mean():.1f} | {_fmt_std(ds)} | "
-                   f"[{ci.low:.1f}, {ci.high:.1f}] | {rc.mean():.1f} | {is_.mean():.3f} | "
+                   f"{_per_seed(recs, mode, ratio)} | [{ci.low:.1f}, {ci.high:.1f}] | {rc.mean():.1f} | {is_.mean():.3f} | "
                    + ("-" if paper is None else f"{paper:.2f}") + " |")
   return "\n".join(lines)
 

@@ -1,6 +1,7 @@
 """The study runner's bookkeeping, with stand-ins for training and evaluation (no compiles): what runs, what is
 skipped or resumed, what is written, and what is refused."""
 
+import copy
 import json
 import os
 import shutil
@@ -365,7 +366,17 @@ def test_the_report_tables_agree_with_numpy_on_the_records(tmp_path):
   text = report["markdown"]
   # maskfuser at r = 0.5: every seed's DS is the mean of _ds over routes and repeats (the fakes ignore the seed)
   ds = np.mean([_ds("maskfuser", 0.5, i, k) for i in range(ROUTES) for k in range(2)])
-  assert f"| maskfuser |  | 2 | 0.5 | {ds:.1f} | 0.0 |" in text
+  assert f"| maskfuser |  | 2 | 0.5 | {ds:.1f} | 0.0 | s0 {ds:.1f}, s1 {ds:.1f} |" in text
+  # Each seed's DS in its own column, in seed order, whichever order the records come in.
+  changed = copy.deepcopy(records)
+  seed1 = next(r for r in changed if r["row"] == "maskfuser" and r["seed"] == 1)
+  seed1["closed_loop"]["patch"]["summary"]["0.5"]["ds"] = 12.34
+  changed.reverse()
+  text_changed = build_report(study, changed, str(tmp_path / "figures_changed"))["markdown"]
+  assert f"| maskfuser |  | 2 | 0.5 | {(ds + 12.34) / 2:.1f} | {abs(ds - 12.34) / np.sqrt(2):.1f} | " \
+         f"s0 {ds:.1f}, s1 12.3 |" in text_changed
+  expert = next(line for line in text.splitlines() if line.startswith("| expert |  | 1 | 0 |"))
+  assert " | - | - | [" in expert  # no seed: no std, no per-seed column
   # transfuser minus maskfuser, paired over the 4 routes, 2 seeds each (identical, so the seed level adds nothing)
   per_route_at = lambda a, r: np.array([np.mean([_ds(a, r, i, k) for k in range(2)]) for i in range(ROUTES)])
   ci = stats.paired_difference_ci(per_route_at("maskfuser", 0.0), per_route_at("transfuser", 0.0))
