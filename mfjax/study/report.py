@@ -135,12 +135,12 @@ def _seed_means(records: Sequence[dict], mode: str, ratio: float, key: str) -> n
 
 
 def _per_seed(records: Sequence[dict], mode: str, ratio: float) -> str:
-  """Each seed's DS, "s0 82.8, s1 62.2" (records without a seed, the expert's: "-")."""
+  """Each seed's DS, "s0 82.8, s1 62.2", in the records' order (`_by_row`'s: by seed); "-" for the expert's record."""
   scored = [r for r in records if (_modes(r, mode) or {}).get("summary", {}).get(str(float(ratio))) is not None]
   if not scored or scored[0]["seed"] is None:
     return "-"
   ds = _seed_means(scored, mode, ratio, "ds")
-  return ", ".join(f"s{r['seed']} {v:.1f}" for r, v in sorted(zip(scored, ds), key=lambda p: p[0]["seed"]))
+  return ", ".join(f"s{r['seed']} {v:.1f}" for r, v in zip(scored, ds))
 
 
 def driving_table(study: Study, records: Sequence[dict], mode: str) -> str:

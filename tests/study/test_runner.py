@@ -367,7 +367,7 @@ def test_the_report_tables_agree_with_numpy_on_the_records(tmp_path):
   # maskfuser at r = 0.5: every seed's DS is the mean of _ds over routes and repeats (the fakes ignore the seed)
   ds = np.mean([_ds("maskfuser", 0.5, i, k) for i in range(ROUTES) for k in range(2)])
   assert f"| maskfuser |  | 2 | 0.5 | {ds:.1f} | 0.0 | s0 {ds:.1f}, s1 {ds:.1f} |" in text
-  # Each seed's DS in its own column, in seed order, whichever order the records come in.
+  # Each seed's DS in its own column, in seed order whichever order the records come in (reversed here).
   changed = copy.deepcopy(records)
   seed1 = next(r for r in changed if r["row"] == "maskfuser" and r["seed"] == 1)
   seed1["closed_loop"]["patch"]["summary"]["0.5"]["ds"] = 12.34
