@@ -21,7 +21,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.axis import Axis  # noqa: E402
 from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
+from matplotlib.text import Text  # noqa: E402
 
 from mfjax.sim import lights as lights_lib  # noqa: E402
 from mfjax.configs.world import WorldConfig  # noqa: E402
@@ -186,9 +188,6 @@ class FrameGrabber:
   """
 
   def __init__(self, fig, dynamic, blit: bool = True):
-    import matplotlib.axis
-    import matplotlib.text
-
     self.fig, self.blit, self._background, self._positions = fig, blit, None, None
     self._axes, self._layers = [], []
     if not blit:
@@ -196,8 +195,8 @@ class FrameGrabber:
     dynamic = list(dynamic)
     self._axes = [ax for ax in fig.axes if any(a.axes is ax for a in dynamic)]
     for ax in self._axes:
-      children = [a for a in ax.get_children() if a is not ax.patch and not isinstance(a, matplotlib.axis.Axis)
-                  and (not isinstance(a, matplotlib.text.Text) or any(a is d for d in dynamic))]
+      children = [a for a in ax.get_children() if a is not ax.patch and not isinstance(a, Axis)
+                  and (not isinstance(a, Text) or any(a is d for d in dynamic))]
       order = sorted(range(len(children)), key=lambda i: children[i].get_zorder())  # stable: insertion order
       self._layers.append((ax, [children[i] for i in order]))
       for artist in children:

@@ -125,22 +125,27 @@ def _fmt_std(x: np.ndarray) -> str:
   return f"{x.std(ddof=1):.1f}" if len(x) > 1 else "-"
 
 
-def _seed_means(records: Sequence[dict], mode: str, ratio: float, key: str) -> np.ndarray:
-  vals = []
+def _seed_values(records: Sequence[dict], mode: str, ratio: float, key: str) -> list[tuple[Optional[int], float]]:
+  """(seed, summary `key`) of each record that has `mode` at `ratio`, in the records' order."""
+  out = []
   for r in records:
     result = _modes(r, mode)
     if result is not None and str(float(ratio)) in result["summary"]:
-      vals.append(result["summary"][str(float(ratio))][key])
-  return np.asarray(vals, np.float64)
+      out.append((r["seed"], result["summary"][str(float(ratio))][key]))
+  return out
+
+
+def _seed_means(records: Sequence[dict], mode: str, ratio: float, key: str) -> np.ndarray:
+  """[records with `mode` at `ratio`] their summary `key`, in the records' order."""
+  return np.asarray([value for _, value in _seed_values(records, mode, ratio, key)], np.float64)
 
 
 def _per_seed(records: Sequence[dict], mode: str, ratio: float) -> str:
   """Each seed's DS, "s0 82.8, s1 62.2", in the records' order (`_by_row`'s: by seed); "-" for the expert's record."""
-  scored = [r for r in records if (_modes(r, mode) or {}).get("summary", {}).get(str(float(ratio))) is not None]
-  if not scored or scored[0]["seed"] is None:
+  values = _seed_values(records, mode, ratio, "ds")
+  if not values or values[0][0] is None:
     return "-"
-  ds = _seed_means(scored, mode, ratio, "ds")
-  return ", ".join(f"s{r['seed']} {v:.1f}" for r, v in zip(scored, ds))
+  return ", ".join(f"s{seed} {ds:.1f}" for seed, ds in values)
 
 
 def driving_table(study: Study, records: Sequence[dict], mode: str) -> str:
