@@ -2,6 +2,8 @@
 
     python -m experiments.profile_train                                  # cpu preset, both stages, batch 16
     python -m experiments.profile_train --configs cpu_2026a,cpu --batch 16,64
+    python -m experiments.profile_train --configs cpu --batch 64 --top 20 --keep_trace /tmp/prof
+    python -m experiments.profile_train --from_trace /tmp/prof/cpu_b64_imitation --top 20   # no compile
 
 For each (preset, batch, stage) it compiles, on one device, the update that
 the training loop runs (`mfjax.train.make_update_fn` under `parallel_update`,
@@ -14,7 +16,13 @@ to the part of the network its HLO metadata names (the Flax module path in
 check). It prints median update ms, samples/s, and per part the share of
 the traced kernel time and its kernel count; the total number of kernels is
 what costs on XLA CPU for small models (a per-kernel overhead), FLOPs what
-costs for big ones.
+costs for big ones. With `--top N` it also prints the N slowest kernels
+(opcode, output shape, op_name), the time per kernel kind (the HLO name
+without its number: `transpose_copy_fusion`, `dot`, `convolution`, ...)
+and per module (the first two Flax modules of the op_name, forward and
+backward apart). `--keep_trace DIR` keeps each trace with its compiled HLO
+and a `profile.json` (the row printed), so `--from_trace` reads the
+tables again later without compiling.
 """
 
 from __future__ import annotations
@@ -92,11 +100,11 @@ def hlo_kernels(text: str) -> dict[str, str]:
 
 
 def traced_kernel_us(trace_dir: str, kernels: dict[str, str]) -> dict[str, float]:
-  """Microseconds per kernel name summed over the perfetto trace in `trace_dir` (names not in `kernels` dropped)."""
+  """Microseconds per kernel name summed over the newest perfetto trace in `trace_dir` (others' names dropped)."""
   files = glob.glob(os.path.join(trace_dir, "**", "*.json.gz"), recursive=True)
   if not files:
     return {}
-  with gzip.open(files[0], "rt") as f:
+  with gzip.open(max(files, key=os.path.getmtime), "rt") as f:  # the newest, when a kept directory has several
     events = json.load(f)
   events = events.get("traceEvents", events) if isinstance(events, dict) else events
   total: dict[str, float] = collections.defaultdict(float)
@@ -107,7 +115,70 @@ def traced_kernel_us(trace_dir: str, kernels: dict[str, str]) -> dict[str, float
   return total
 
 
-def profile(config_name: str, batch: int, stage: str, repeats: int, overrides, keep_trace: str = "") -> dict:
+def kernel_kind(name: str) -> str:
+  """An HLO instruction's kind: its name without the trailing number ('transpose_copy_fusion.92' -> '..._fusion')."""
+  return re.sub(r"(?:[.\-]\d+)+$", "", name)
+
+
+def module_of(op_name: str, depth: int = 2) -> str:
+  """'fwd'/'bwd' and the first `depth` Flax modules below the model of an op_name ('' when it names none)."""
+  direction = "bwd" if "transpose(" in op_name else "fwd"
+  pieces = [re.sub(r"^.*\(|\)+$", "", piece) for piece in op_name.split("/")[1:]]  # drop jit(step)
+  modules = [piece for piece in pieces[1:]  # pieces[0] is the model; 'MaskFuser._early_fusion' names a method
+             if piece and not piece.startswith(("jit(", "vmap")) and "._" not in piece][:depth]
+  return f"{direction} {'/'.join(modules)}" if modules else ""
+
+
+def kernel_rows(text: str, per_kernel_us: dict[str, float], repeats: int) -> list[dict]:
+  """Every kernel of a compiled HLO text with its traced ms per update, slowest first.
+
+  Each row: name, kind (`kernel_kind`), opcode, shape (the output's), part (`part_of`), op_name, ms.
+  """
+  kernels = hlo_kernels(text)
+  rows = []
+  for line in text.splitlines():
+    match = _INSTRUCTION.match(line)
+    if not match or match.group(1) not in kernels:
+      continue
+    name = match.group(1)
+    op_name = re.search(r'op_name="([^"]*)"', line)
+    shape = re.match(r"^\s*(?:ROOT\s+)?%?[\w.\-]+\s*=\s*(\S+)", line)
+    rows.append({"name": name, "kind": kernel_kind(name), "opcode": match.group(2),
+                 "shape": shape.group(1) if shape else "", "part": kernels[name],
+                 "op_name": op_name.group(1) if op_name else "", "ms": per_kernel_us.get(name, 0.0) / repeats / 1e3})
+  return sorted(rows, key=lambda row: -row["ms"])
+
+
+def totals(rows: list[dict], key) -> list[tuple[str, float, int]]:
+  """[(group, ms, kernels)] of `kernel_rows` grouped by key(row), slowest first (ties by name)."""
+  groups: dict[str, list[float]] = collections.defaultdict(lambda: [0.0, 0])
+  for row in rows:
+    groups[key(row)][0] += row["ms"]
+    groups[key(row)][1] += 1
+  return sorted(((k, v[0], int(v[1])) for k, v in groups.items()), key=lambda g: (-g[1], g[0]))
+
+
+def print_top(rows: list[dict], top: int) -> None:
+  """The `top` slowest kernels, then the ms per kernel kind and per module (`--top`)."""
+  traced = sum(row["ms"] for row in rows) or float("nan")
+  print(f"\n{top} slowest kernels (ms per update)\n| ms | kind | opcode | output | op_name |\n|---|---|---|---|---|")
+  for row in rows[:top]:
+    print(f"| {row['ms']:.1f} | {row['kind']} | {row['opcode']} | {row['shape']} | {row['op_name'][-100:]} |")
+  for title, key in (("kernel kind", lambda row: row["kind"]),
+                     ("module", lambda row: module_of(row["op_name"]) or f"(no module) {row['part']}")):
+    print(f"\n| {title} | ms | share | kernels |\n|---|---|---|---|")
+    for group, ms, count in totals(rows, key)[:top]:
+      print(f"| {group} | {ms:.1f} | {100 * ms / traced:.0f} % | {count} |")
+
+
+def part_table(rows: list[dict]) -> dict[str, dict]:
+  """{part: {'ms', 'kernels'}} of `kernel_rows`, slowest part first."""
+  return {part: {"ms": ms, "kernels": count} for part, ms, count in totals(rows, lambda row: row["part"])}
+
+
+def profile(config_name: str, batch: int, stage: str, repeats: int, overrides,
+            keep_trace: str = "") -> tuple[dict, list[dict]]:
+  """One (preset, batch, stage): its row (update ms, samples/s, FLOPs, kernels, ms per part) and `kernel_rows`."""
   config = get_config(config_name, overrides=(*overrides, f"train.batch_size={batch}"))
   model = build_model(config)
   optimizer = make_optimizer(config.optimizer, config.train.steps)
@@ -116,26 +187,53 @@ def profile(config_name: str, batch: int, stage: str, repeats: int, overrides, k
   state = replicate(jax.jit(lambda x: create_train_state(model, optimizer, x, 0))(inputs), mesh)
   step = parallel_update(make_update_fn(model, optimizer, stage, axis_name="data"), mesh)  # as bench_train times it
   compiled, flops = benchmarking.compile_with_flops(step, state, inputs, labels)
-  kernels = hlo_kernels(compiled.as_text())
+  text = compiled.as_text()
   seconds = benchmarking.median(benchmarking.time_calls(compiled, state, inputs, labels, repeats=repeats))
   with tempfile.TemporaryDirectory() as scratch:
     trace_dir = os.path.join(keep_trace, f"{config_name}_b{batch}_{stage}") if keep_trace else scratch
     if keep_trace:
       os.makedirs(trace_dir, exist_ok=True)
       with open(os.path.join(trace_dir, "update.hlo"), "w") as f:
-        f.write(compiled.as_text())
+        f.write(text)
     with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
       for _ in range(repeats):
         benchmarking.block(compiled(state, inputs, labels))
-    per_kernel = traced_kernel_us(trace_dir, kernels)
-  parts: dict[str, list[float]] = collections.defaultdict(lambda: [0.0, 0])
-  for name, part in kernels.items():
-    parts[part][1] += 1
-    parts[part][0] += per_kernel.get(name, 0.0) / repeats
-  return {"preset": config_name, "batch": batch, "stage": stage, "update_ms": 1e3 * seconds,
-          "samples_per_s": batch / seconds, "gflop": flops / 1e9, "gflops_per_s": flops / seconds / 1e9,
-          "kernels": len(kernels), "traced_ms": sum(p[0] for p in parts.values()) / 1e3,
-          "parts": {k: {"ms": v[0] / 1e3, "kernels": v[1]} for k, v in sorted(parts.items(), key=lambda kv: -kv[1][0])}}
+    rows = kernel_rows(text, traced_kernel_us(trace_dir, hlo_kernels(text)), repeats)
+    parts = part_table(rows)
+    row = {"preset": config_name, "batch": batch, "stage": stage, "repeats": repeats, "update_ms": 1e3 * seconds,
+           "samples_per_s": batch / seconds, "gflop": flops / 1e9, "gflops_per_s": flops / seconds / 1e9,
+           "kernels": len(rows), "traced_ms": sum(p["ms"] for p in parts.values()), "parts": parts}
+    if keep_trace:
+      with open(os.path.join(trace_dir, "profile.json"), "w") as f:
+        json.dump(row, f, indent=1)
+  return row, rows
+
+
+def from_trace(trace_dir: str) -> tuple[dict, list[dict]]:
+  """The row and kernel rows of a trace kept by `--keep_trace` (its update.hlo, profile.json and trace)."""
+  paths = [os.path.join(trace_dir, name) for name in ("update.hlo", "profile.json")]
+  missing = [path for path in paths if not os.path.isfile(path)]
+  if missing:
+    raise SystemExit(f"--from_trace {trace_dir}: {missing} missing; it is not a directory kept by --keep_trace")
+  with open(paths[0]) as f:
+    text = f.read()
+  with open(paths[1]) as f:
+    row = json.load(f)
+  per_kernel = traced_kernel_us(trace_dir, hlo_kernels(text))
+  if not per_kernel:
+    raise SystemExit(f"--from_trace {trace_dir}: no perfetto trace (*.json.gz) with this HLO's kernels in it")
+  return row, kernel_rows(text, per_kernel, row["repeats"])
+
+
+def print_row(row: dict, peak: float | None) -> None:
+  rate = f" ({100 * row['gflops_per_s'] * 1e9 / peak:.1f} % of peak)" if peak else ""
+  print(f"\n{row['preset']} batch {row['batch']} {row['stage']}: update {row['update_ms']:.0f} ms (median of "
+        f"{row['repeats']}), {row['samples_per_s']:.1f} samples/s, {row['gflop']:.1f} GFLOP, "
+        f"{row['gflops_per_s']:.1f} GFLOP/s{rate}, {row['kernels']} kernels, traced kernel time {row['traced_ms']:.0f} ms")
+  print("| part | ms | share | kernels |\n|---|---|---|---|")
+  for part, v in row["parts"].items():
+    share = v["ms"] / row["traced_ms"] if row["traced_ms"] else float("nan")
+    print(f"| {part} | {v['ms']:.1f} | {100 * share:.0f} % | {v['kernels']} |")
 
 
 def main(argv=None) -> None:
@@ -145,24 +243,26 @@ def main(argv=None) -> None:
   parser.add_argument("--stages", default="pretrain,imitation")
   parser.add_argument("--repeats", type=int, default=3)
   config_flags.add_set(parser, "model.vit_layers=2", "overrides of every config")
-  parser.add_argument("--keep_trace", default="", help="keep each trace and compiled HLO under this directory")
+  parser.add_argument("--keep_trace", default="", help="keep each trace, compiled HLO and profile.json under this directory")
+  parser.add_argument("--top", type=int, default=0, help="also print the N slowest kernels and the ms per kind and module")
+  parser.add_argument("--from_trace", default="", help="print the tables of a directory kept by --keep_trace; no compile")
   args = parser.parse_args(argv)
+  if args.from_trace:
+    row, kernels = from_trace(args.from_trace)
+    print_row(row, None)
+    print_top(kernels, args.top or 20)
+    return
   peak = benchmarking.matmul_peak_flops()
   print(f"fp32 matmul peak in this run: {peak / 1e9:.1f} GFLOP/s")
   rows = []
   for name in args.configs.split(","):
     for batch in (int(b) for b in args.batch.split(",")):
       for stage in args.stages.split(","):
-        row = profile(name, batch, stage, args.repeats, args.set, args.keep_trace)
+        row, kernels = profile(name, batch, stage, args.repeats, args.set, args.keep_trace)
         rows.append(row)
-        print(f"\n{row['preset']} batch {row['batch']} {row['stage']}: update {row['update_ms']:.0f} ms (median of "
-              f"{args.repeats}), {row['samples_per_s']:.1f} samples/s, {row['gflop']:.1f} GFLOP, "
-              f"{row['gflops_per_s']:.1f} GFLOP/s ({100 * row['gflops_per_s'] * 1e9 / peak:.1f} % of peak), "
-              f"{row['kernels']} kernels, traced kernel time {row['traced_ms']:.0f} ms")
-        print("| part | ms | share | kernels |\n|---|---|---|---|")
-        for part, v in row["parts"].items():
-          share = v["ms"] / row["traced_ms"] if row["traced_ms"] else float("nan")
-          print(f"| {part} | {v['ms']:.1f} | {100 * share:.0f} % | {v['kernels']} |")
+        print_row(row, peak)
+        if args.top:
+          print_top(kernels, args.top)
   print(json.dumps({"peak_gflops": peak / 1e9, "rows": rows}))
 
 
