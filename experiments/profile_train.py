@@ -100,7 +100,10 @@ def hlo_kernels(text: str) -> dict[str, str]:
 
 
 def traced_kernel_us(trace_dir: str, kernels: dict[str, str]) -> dict[str, float]:
-  """Microseconds per kernel name summed over the newest perfetto trace in `trace_dir` (others' names dropped)."""
+  """Microseconds per kernel name, summed over the newest perfetto trace in `trace_dir`.
+
+  Names not in `kernels` are dropped.
+  """
   files = glob.glob(os.path.join(trace_dir, "**", "*.json.gz"), recursive=True)
   if not files:
     return {}
@@ -229,7 +232,8 @@ def print_row(row: dict, peak: float | None) -> None:
   rate = f" ({100 * row['gflops_per_s'] * 1e9 / peak:.1f} % of peak)" if peak else ""
   print(f"\n{row['preset']} batch {row['batch']} {row['stage']}: update {row['update_ms']:.0f} ms (median of "
         f"{row['repeats']}), {row['samples_per_s']:.1f} samples/s, {row['gflop']:.1f} GFLOP, "
-        f"{row['gflops_per_s']:.1f} GFLOP/s{rate}, {row['kernels']} kernels, traced kernel time {row['traced_ms']:.0f} ms")
+        f"{row['gflops_per_s']:.1f} GFLOP/s{rate}, {row['kernels']} kernels, "
+        f"traced kernel time {row['traced_ms']:.0f} ms")
   print("| part | ms | share | kernels |\n|---|---|---|---|")
   for part, v in row["parts"].items():
     share = v["ms"] / row["traced_ms"] if row["traced_ms"] else float("nan")
@@ -243,9 +247,9 @@ def main(argv=None) -> None:
   parser.add_argument("--stages", default="pretrain,imitation")
   parser.add_argument("--repeats", type=int, default=3)
   config_flags.add_set(parser, "model.vit_layers=2", "overrides of every config")
-  parser.add_argument("--keep_trace", default="", help="keep each trace, compiled HLO and profile.json under this directory")
-  parser.add_argument("--top", type=int, default=0, help="also print the N slowest kernels and the ms per kind and module")
-  parser.add_argument("--from_trace", default="", help="print the tables of a directory kept by --keep_trace; no compile")
+  parser.add_argument("--keep_trace", default="", help="keep each trace, its HLO and profile.json under this directory")
+  parser.add_argument("--top", type=int, default=0, help="also print the N slowest kernels, ms per kind and per module")
+  parser.add_argument("--from_trace", default="", help="print the tables of a --keep_trace directory; no compile")
   args = parser.parse_args(argv)
   if args.from_trace:
     row, kernels = from_trace(args.from_trace)

@@ -55,7 +55,8 @@ def test_kernels_are_charged_per_update_to_kind_module_and_part(kept_trace):
   assert modules == [("bwd mbt1/column_encoder", 5.0, 1), ("", 1.0, 1), ("fwd image_stage1/block0", 1.0, 2)]
   assert profile_train.module_of(kernels[0]["op_name"], depth=4) == "bwd mbt1/column_encoder/block_0/mlp"
   parts = profile_train.part_table(kernels)
-  assert parts == {"MBT": {"ms": 5.0, "kernels": 1}, "other": {"ms": 1.0, "kernels": 1}, "trunks": {"ms": 1.0, "kernels": 2}}
+  assert parts == {"MBT": {"ms": 5.0, "kernels": 1}, "other": {"ms": 1.0, "kernels": 1},
+                   "trunks": {"ms": 1.0, "kernels": 2}}
   assert list(parts) == ["MBT", "other", "trunks"]
 
 
