@@ -66,12 +66,16 @@ NOT_KERNELS = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast",
 _INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*[^=]*?\s([a-z][\w\-]*)\(")
 
 
+def _unwrap(piece: str) -> str:
+  """One op_name piece without its transformation wrappers: 'transpose(jvp(MaskFuser))' -> 'MaskFuser'."""
+  return re.sub(r"^.*\(|\)+$", "", piece)
+
+
 def part_of(metadata: str) -> str:
   """The network part an HLO instruction's metadata string belongs to."""
   name = re.search(r'op_name="([^"]*)"', metadata)
   path = name.group(1) if name else ""
-  for piece in path.split("/"):
-    piece = re.sub(r"^.*\(|\)+$", "", piece)  # jvp(MaskFuser) -> MaskFuser, ...
+  for piece in map(_unwrap, path.split("/")):
     if piece in MODULE_PARTS:
       return MODULE_PARTS[piece]
   source = re.search(r'source_file="([^"]*)"', metadata)
@@ -126,18 +130,17 @@ def kernel_kind(name: str) -> str:
 def module_of(op_name: str, depth: int = 2) -> str:
   """'fwd'/'bwd' and the first `depth` Flax modules below the model of an op_name ('' when it names none)."""
   direction = "bwd" if "transpose(" in op_name else "fwd"
-  pieces = [re.sub(r"^.*\(|\)+$", "", piece) for piece in op_name.split("/")[1:]]  # drop jit(step)
+  pieces = [_unwrap(piece) for piece in op_name.split("/")[1:]]  # drop jit(step)
   modules = [piece for piece in pieces[1:]  # pieces[0] is the model; 'MaskFuser._early_fusion' names a method
              if piece and not piece.startswith(("jit(", "vmap")) and "._" not in piece][:depth]
   return f"{direction} {'/'.join(modules)}" if modules else ""
 
 
-def kernel_rows(text: str, per_kernel_us: dict[str, float], repeats: int) -> list[dict]:
-  """Every kernel of a compiled HLO text with its traced ms per update, slowest first.
+def kernel_rows(text: str, kernels: dict[str, str], per_kernel_us: dict[str, float], repeats: int) -> list[dict]:
+  """Every kernel of a compiled HLO text (`hlo_kernels(text)`) with its traced ms per update, slowest first.
 
   Each row: name, kind (`kernel_kind`), opcode, shape (the output's), part (`part_of`), op_name, ms.
   """
-  kernels = hlo_kernels(text)
   rows = []
   for line in text.splitlines():
     match = _INSTRUCTION.match(line)
@@ -201,7 +204,8 @@ def profile(config_name: str, batch: int, stage: str, repeats: int, overrides,
     with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
       for _ in range(repeats):
         benchmarking.block(compiled(state, inputs, labels))
-    rows = kernel_rows(text, traced_kernel_us(trace_dir, hlo_kernels(text)), repeats)
+    kernels = hlo_kernels(text)
+    rows = kernel_rows(text, kernels, traced_kernel_us(trace_dir, kernels), repeats)
     parts = part_table(rows)
     row = {"preset": config_name, "batch": batch, "stage": stage, "repeats": repeats, "update_ms": 1e3 * seconds,
            "samples_per_s": batch / seconds, "gflop": flops / 1e9, "gflops_per_s": flops / seconds / 1e9,
@@ -222,10 +226,11 @@ def from_trace(trace_dir: str) -> tuple[dict, list[dict]]:
     text = f.read()
   with open(paths[1]) as f:
     row = json.load(f)
-  per_kernel = traced_kernel_us(trace_dir, hlo_kernels(text))
+  kernels = hlo_kernels(text)
+  per_kernel = traced_kernel_us(trace_dir, kernels)
   if not per_kernel:
     raise SystemExit(f"--from_trace {trace_dir}: no perfetto trace (*.json.gz) with this HLO's kernels in it")
-  return row, kernel_rows(text, per_kernel, row["repeats"])
+  return row, kernel_rows(text, kernels, per_kernel, row["repeats"])
 
 
 def print_row(row: dict, peak: float | None) -> None:
