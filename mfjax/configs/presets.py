@@ -146,7 +146,10 @@ TINY = Config(
         mbt_column_layers=1,
         mbt_depth_bins=(5, 3),
         mbt_polar_columns=(32, 32),
-        mbt_fusion_grid=(0, 0),
+        # Stage 1 pooled to 8 x 8 (128 fusion tokens, not 512), as the cpu preset pools its stage 1:
+        # both MBT fusion paths run in the tests, and the 512 x 512 attention, at the suite's -O0 over a third
+        # of the update's time, is gone (BUILD_NOTES "Test suite speed").
+        mbt_fusion_grid=(8, 0),
         plain_image_anchors=(2, 8),
         plain_bev_anchors=(4, 4),
         deep_stage_widths=(16, 24),

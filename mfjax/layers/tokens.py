@@ -1,7 +1,7 @@
 """Unified tokenization (paper Sec. "Late Fusion"): patch tokens with PE + SE.
 
 Each modality's final feature map is cut into patch x patch cells (a strided
-convolution, ViT's patch embedding). Every token gets the 2-D sin-cos
+convolution, ViT's patch embedding, computed as a matmul). Every token gets the 2-D sin-cos
 positional embedding of its own modality grid (MAE's `get_2d_sincos_pos_embed`)
 plus a learned segment embedding that says which modality (range view or BEV)
 it comes from.
@@ -16,6 +16,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from mfjax.layers.patches import patchify
 
 Dtype = Any
 
@@ -38,8 +40,33 @@ def sincos_2d(dim: int, grid_hw: tuple[int, int]) -> np.ndarray:
   return np.concatenate([sincos_1d(dim // 2, rows), sincos_1d(dim // 2, cols)], axis=1).astype(np.float32)
 
 
+class PatchConv(nn.Module):
+  """A p x p, stride-p 'VALID' convolution computed as one matmul over the flattened patches.
+
+  The same function and parameters as `nn.Conv(dim, (p, p), strides=(p, p), padding='VALID')`
+  (kernel [p, p, C, D] LeCun-normal, bias [D] zeros; `PatchEmbed` names it `Conv_0`, as
+  that convolution was named, so checkpoints load either way). As a `dot`, its input
+  gradient is a matmul too: a strided convolution's is a base-dilated one, which XLA CPU
+  runs on a slow generic path (BUILD_NOTES "Test suite speed").
+  """
+
+  dim: int
+  patch_size: int
+  dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x_BxHxWxC: jax.Array) -> jax.Array:
+    """[B, H, W, C] -> [B, (H / p) * (W / p), D], tokens row-major over the patch grid."""
+    p, c = self.patch_size, x_BxHxWxC.shape[-1]
+    kernel = self.param("kernel", nn.initializers.lecun_normal(), (p, p, c, self.dim), jnp.float32)
+    bias = self.param("bias", nn.initializers.zeros_init(), (self.dim,), jnp.float32)
+    x, kernel, bias = nn.dtypes.promote_dtype(x_BxHxWxC, kernel, bias, dtype=self.dtype)
+    patches = patchify(x, p)  # [B, N, p*p*C], (p, q, c) order as the kernel's first three axes
+    return jnp.einsum("bnk,kd->bnd", patches, kernel.reshape(p * p * c, self.dim)) + bias[None, None]  # [B, N, D]
+
+
 class PatchEmbed(nn.Module):
-  """[B, H, W, C] -> [B, (H / p) * (W / p), D] by a p x p, stride-p convolution."""
+  """[B, H, W, C] -> [B, (H / p) * (W / p), D] by a p x p, stride-p convolution (`PatchConv`)."""
 
   dim: int
   patch_size: int
@@ -51,8 +78,7 @@ class PatchEmbed(nn.Module):
     p = self.patch_size
     if h % p or w % p:
       raise ValueError(f"feature map {h}x{w} is not divisible by patch size {p}")
-    x = nn.Conv(self.dim, (p, p), strides=(p, p), padding="VALID", dtype=self.dtype)(x_BxHxWxC)  # [B, H/p, W/p, D]
-    return x.reshape(x.shape[0], -1, self.dim)  # [B, N, D]
+    return PatchConv(self.dim, p, dtype=self.dtype, name="Conv_0")(x_BxHxWxC)  # [B, N, D]
 
 
 class PositionSegmentEmbedding(nn.Module):

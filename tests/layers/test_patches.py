@@ -45,3 +45,30 @@ def test_errors_on_bad_shapes():
     unpatchify(np.zeros((1, 5, 48)), 4, (2, 3), 3)
   with pytest.raises(ValueError, match="patch length"):
     unpatchify(np.zeros((1, 6, 47)), 4, (2, 3), 3)
+
+
+def test_patch_embed_is_the_strided_convolution_it_replaces():
+  """`PatchEmbed` (a matmul over patches) = a p x p, stride-p VALID convolution, with nn.Conv's parameters."""
+  import flax.linen as nn
+  import jax
+
+  from mfjax.layers import PatchEmbed
+
+  x = np.asarray(jax.random.normal(jax.random.key(0), (2, 8, 12, 5)), np.float64)
+  params = PatchEmbed(7, 4).init(jax.random.key(1), x.astype(np.float32))
+  conv = nn.Conv(7, (4, 4), strides=(4, 4), padding="VALID")
+  conv_params = conv.init(jax.random.key(1), x.astype(np.float32))
+  assert jax.tree.structure(params["params"]["Conv_0"]) == jax.tree.structure(conv_params["params"])
+  kernel = np.asarray(params["params"]["Conv_0"]["kernel"], np.float64)  # [p, p, C, D]
+  assert kernel.shape == (4, 4, 5, 7) and np.std(kernel) > 0.05 and not np.any(params["params"]["Conv_0"]["bias"])
+  bias = np.linspace(-1.0, 1.0, 7)
+  params = {"params": {"Conv_0": {"kernel": kernel.astype(np.float32), "bias": bias.astype(np.float32)}}}
+  out = np.asarray(PatchEmbed(7, 4).apply(params, x.astype(np.float32)))
+  # numpy: token i * 3 + j is patch (i, j) of the 2 x 3 grid, contracted with the kernel over (p, q, c).
+  reference = np.stack([np.stack([np.einsum("pqc,pqcd->d", x[b, 4 * i:4 * i + 4, 4 * j:4 * j + 4], kernel) + bias
+                                  for i in range(2) for j in range(3)]) for b in range(2)])
+  np.testing.assert_allclose(out, reference, rtol=1e-5, atol=1e-5)
+  convolved = np.asarray(conv.apply({"params": params["params"]["Conv_0"]}, x.astype(np.float32)))
+  np.testing.assert_allclose(out, convolved.reshape(2, 6, 7), rtol=1e-5, atol=1e-5)
+  with pytest.raises(ValueError, match="not divisible by patch size 4"):
+    PatchEmbed(7, 4).init(jax.random.key(1), np.zeros((1, 6, 12, 5), np.float32))
