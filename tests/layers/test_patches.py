@@ -54,11 +54,17 @@ def test_patch_embed_is_the_strided_convolution_it_replaces():
 
   from mfjax.layers import PatchEmbed
 
+  class ConvEmbed(nn.Module):  # the embedding as a convolution: nn.Conv, auto-named Conv_0
+    @nn.compact
+    def __call__(self, x):
+      return nn.Conv(7, (4, 4), strides=(4, 4), padding="VALID")(x)
+
   x = np.asarray(jax.random.normal(jax.random.key(0), (2, 8, 12, 5)), np.float64)
   params = PatchEmbed(7, 4).init(jax.random.key(1), x.astype(np.float32))
-  conv = nn.Conv(7, (4, 4), strides=(4, 4), padding="VALID")
-  conv_params = conv.init(jax.random.key(1), x.astype(np.float32))
-  assert jax.tree.structure(params["params"]["Conv_0"]) == jax.tree.structure(conv_params["params"])
+  conv_params = ConvEmbed().init(jax.random.key(1), x.astype(np.float32))
+  # The same tree and initial values from the same key: checkpoints of either load into the other.
+  assert jax.tree.structure(params) == jax.tree.structure(conv_params)
+  assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(conv_params)))
   kernel = np.asarray(params["params"]["Conv_0"]["kernel"], np.float64)  # [p, p, C, D]
   assert kernel.shape == (4, 4, 5, 7) and np.std(kernel) > 0.05 and not np.any(params["params"]["Conv_0"]["bias"])
   bias = np.linspace(-1.0, 1.0, 7)
@@ -68,7 +74,7 @@ def test_patch_embed_is_the_strided_convolution_it_replaces():
   reference = np.stack([np.stack([np.einsum("pqc,pqcd->d", x[b, 4 * i:4 * i + 4, 4 * j:4 * j + 4], kernel) + bias
                                   for i in range(2) for j in range(3)]) for b in range(2)])
   np.testing.assert_allclose(out, reference, rtol=1e-5, atol=1e-5)
-  convolved = np.asarray(conv.apply({"params": params["params"]["Conv_0"]}, x.astype(np.float32)))
+  convolved = np.asarray(ConvEmbed().apply(params, x.astype(np.float32)))
   np.testing.assert_allclose(out, convolved.reshape(2, 6, 7), rtol=1e-5, atol=1e-5)
   with pytest.raises(ValueError, match="not divisible by patch size 4"):
     PatchEmbed(7, 4).init(jax.random.key(1), np.zeros((1, 6, 12, 5), np.float32))
