@@ -95,6 +95,7 @@ class DrivingWorld:
     driver_config = dataclasses.replace(config, controller=self.controller_config)
     self.behaviour = BehaviourPolicy(ModelDriver(driver_config), self.dagger_beta, self.action_noise,
                                      to_vehicle=self.unrotate_waypoints if self.rotate_lidar else None)
+    self._init_programs: dict[int, Callable] = {}  # devices -> jitted per-device init (see init_loop)
 
   # -- the pieces of make_train_iteration ------------------------------------
   def lidar_rotation(self, env_state) -> jax.Array:
@@ -148,16 +149,27 @@ class DrivingWorld:
     return env_state, buffer, self.behaviour.init(key_beta, num)
 
   def init_loop(self, train_state: TrainState, mesh: Mesh, seed: int) -> LoopState:
-    """Fresh envs, buffers and policies on every device of `mesh`, plus the replicated train state."""
+    """Fresh envs, buffers and policies on every device of `mesh`, plus the replicated train state.
+
+    The per-device init is traced and compiled once per device count and world: later runs that keep this
+    world (`run_training` does, per program config) only run it.
+    """
     devices = mesh.devices.size
     keys = jax.random.split(jax.random.fold_in(jax.random.key(seed), 1), devices)
-    # Strong dtypes throughout: a weak-typed leaf (a Python-scalar fill in the world's reset) would come back
-    # strongly typed from the first iteration and make the second one compile again.
-    strong = lambda tree: jax.tree.map(lambda x: jax.lax.convert_element_type(x, x.dtype), tree)  # noqa: E731
-    env_state, buffer, policy = jax.jit(jax.vmap(lambda k: strong(self._init_device(k, devices))))(keys)
+    init = self._init_programs.get(devices)
+    if init is None:
+      # Strong dtypes throughout: a weak-typed leaf (a Python-scalar fill in the world's reset) would come back
+      # strongly typed from the first iteration and make the second one compile again.
+      strong = lambda tree: jax.tree.map(lambda x: jax.lax.convert_element_type(x, x.dtype), tree)  # noqa: E731
+      init = self._init_programs[devices] = jax.jit(jax.vmap(lambda k: strong(self._init_device(k, devices))))
+    env_state, buffer, policy = init(keys)
     loop = LoopState(train=train_state, env_state=env_state, buffer=buffer, policy_state=policy,
                      rng=jax.random.key_data(jax.random.fold_in(jax.random.key(seed), 2)))
     return jax.device_put(loop, self.loop_shardings(loop, mesh))
+
+  def init_cache_sizes(self) -> dict[int, int]:
+    """Compiled executables of `init_loop`'s per-device init, by device count ({1: 1} after any number of runs)."""
+    return {devices: init._cache_size() for devices, init in self._init_programs.items()}
 
   @staticmethod
   def loop_specs(loop: LoopState) -> LoopState:

@@ -90,6 +90,7 @@ def test_in_loop_run_killed_and_resumed_ends_where_an_uninterrupted_one_does(tmp
   resumed = run_training(config, "imitation", str(tmp_path / "split"), resume=True, progress=False)
   programs = _programs(program_config(config), "imitation", data_mesh(1), "shard_map")
   assert programs.loop.cache_sizes() == {"collect": 1, "sample": 1, "step": 1}
+  assert programs.world.init_cache_sizes() == {1: 1}  # the envs' and ring's init: traced once for all the runs
   assert int(resumed.step) == int(full.step) == 4
   assert _max_diff(resumed.params, full.params) == 0.0
   full_rows = read_metrics(str(tmp_path / "full" / "metrics.jsonl"))
