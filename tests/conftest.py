@@ -131,21 +131,35 @@ def paper_config():
   return get_config("paper")
 
 
-def pytest_collection_modifyitems(config, items):
-  """The costliest files first, so that the long ones start early on the xdist workers.
+# Files whose tests run the tiny preset's training programs (`run_training` keeps them per program config in a
+# process): one xdist work unit, so that those programs are traced, lowered and compiled once for all of them.
+SHARED_PROGRAM_FILES = ("tests/train/test_driving.py", "tests/experiments/test_closed_loop_cli.py",
+                        "tests/train/test_loop.py")
 
-  A file's cost is the sum of its tests' `slow` markers' `seconds` (`@pytest.mark.slow(seconds=300)`: about what the
-  test took in a run of the suite; 60 where a slow test names none; 0 for other tests). Files go out costliest first,
-  which `--dist loadfile` turns into a longest-first schedule over the workers; order is otherwise kept. xdist keeps
-  this order only with `--no-loadscope-reorder` (pyproject.toml); by default it sends the files with the most tests
-  first.
+
+def _work_unit(item) -> str:
+  """The xdist work unit (`--dist loadgroup`) of a test: 'tiny_training' for SHARED_PROGRAM_FILES, else its file."""
+  path = item.path.relative_to(item.config.rootpath).as_posix()
+  return "tiny_training" if path in SHARED_PROGRAM_FILES else path
+
+
+def pytest_collection_modifyitems(config, items):
+  """Work units of whole files (or of SHARED_PROGRAM_FILES together), the costliest first.
+
+  Each test gets the `xdist_group` mark of its unit (`_work_unit`), so `--dist loadgroup` (pyproject.toml) keeps a
+  file's tests, its module fixtures and compiled functions on one worker. A unit's cost is the sum of its tests'
+  `slow` markers' `seconds` (`@pytest.mark.slow(seconds=300)`: about what the test took in a run of the suite; 60
+  where a slow test names none; 0 for other tests). Units go out costliest first, a longest-first schedule over
+  the workers; order is otherwise kept (a unit's tests run in file order). xdist keeps this order only with
+  `--no-loadscope-reorder` (pyproject.toml); by default it sends the units with the most tests first.
   """
   cost: dict = {}
   for item in items:
+    unit = _work_unit(item)
+    item.add_marker(pytest.mark.xdist_group(unit))
     marker = item.get_closest_marker("slow")
-    if marker is not None:
-      cost[item.path] = cost.get(item.path, 0) + marker.kwargs.get("seconds", 60)
-  items.sort(key=lambda item: -cost.get(item.path, 0))
+    cost[unit] = cost.get(unit, 0) + (marker.kwargs.get("seconds", 60) if marker is not None else 0)
+  items.sort(key=lambda item: -cost[_work_unit(item)])
 
 
 # Where a test's time goes: with MFJAX_TEST_COMPILE_REPORT=FILE, each test appends one JSON line to FILE with its
