@@ -2,7 +2,10 @@
 
 The tests share the tiny preset's compiled programs (run_training keeps them
 per program config in a process), so they stay in one file, in this order: the
-entry-point test compiles both stages, the later ones reuse them.
+entry-point test compiles both stages, the later ones reuse them. The file is
+one xdist work unit with the other files that run those programs
+(`SHARED_PROGRAM_FILES` in tests/conftest.py), so whichever of them runs first
+compiles what they share.
 """
 
 import json
