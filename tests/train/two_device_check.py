@@ -51,9 +51,12 @@ def update_check(model, state0, stage: str, steps: int) -> tuple[dict, dict]:
     losses.append(float(metrics["total"]))
   reference = state.params
   out, steps_2 = {"reference": losses}, {}
+  # One jitted per-device update for both modes: pmap and shard_map call it with the same per-device shapes, so it
+  # is traced once (jit's trace cache), not once per mode.
+  update = jax.jit(make_update_fn(model, optax.sgd(0.05), stage, axis_name="data"))
   for mode, devices in (("shard_map", 2), ("pmap", 2)):
     mesh = data_mesh(devices)
-    step = parallel_update(make_update_fn(model, optax.sgd(0.05), stage, axis_name="data"), mesh, mode)
+    step = parallel_update(update, mesh, mode)
     steps_2[mode] = step
     state = replicate(state0, mesh)  # as the step returns it: one compile (pmap compiles again for a 1-device state)
     batch_in, batch_labels = (shard_batch(inputs, mesh), shard_batch(labels, mesh)) if mode == "shard_map" else (inputs, labels)
