@@ -150,8 +150,9 @@ def pytest_collection_modifyitems(config, items):
   file's tests, its module fixtures and compiled functions on one worker. A unit's cost is the sum of its tests'
   `slow` markers' `seconds` (`@pytest.mark.slow(seconds=300)`: about what the test took in a run of the suite; 60
   where a slow test names none; 0 for other tests). Units go out costliest first, a longest-first schedule over
-  the workers; order is otherwise kept (a unit's tests run in file order). xdist keeps this order only with
-  `--no-loadscope-reorder` (pyproject.toml); by default it sends the units with the most tests first.
+  the workers; order is otherwise kept (a unit's tests run in collection order, each file's in file order). xdist
+  keeps this order only with `--no-loadscope-reorder` (pyproject.toml); by default it sends the units with the most
+  tests first.
   """
   cost: dict = {}
   for item in items:
