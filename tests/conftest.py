@@ -154,13 +154,14 @@ def pytest_collection_modifyitems(config, items):
   keeps this order only with `--no-loadscope-reorder` (pyproject.toml); by default it sends the units with the most
   tests first.
   """
+  units = {item.nodeid: _work_unit(item) for item in items}
   cost: dict = {}
   for item in items:
-    unit = _work_unit(item)
+    unit = units[item.nodeid]
     item.add_marker(pytest.mark.xdist_group(unit))
     marker = item.get_closest_marker("slow")
     cost[unit] = cost.get(unit, 0) + (marker.kwargs.get("seconds", 60) if marker is not None else 0)
-  items.sort(key=lambda item: -cost[_work_unit(item)])
+  items.sort(key=lambda item: -cost[units[item.nodeid]])
 
 
 # Where a test's time goes: with MFJAX_TEST_COMPILE_REPORT=FILE, each test appends one JSON line to FILE with its
