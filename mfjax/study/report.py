@@ -11,9 +11,11 @@ What it shows, per damage mode of the study:
   beside it, and the paper's DS under the modes that read its masking
   ratio (`PAPER_READINGS`).
 - **Differences** of every row from the study's `reference` row, paired over
-  the shared routes: `seeds_routes_difference_ci`. With one seed per row an
-  interval covers the route and traffic noise only, never the spread
-  between training runs; the table says how many seeds each side has.
+  the shared routes: `seeds_routes_difference_ci`, with the paper's
+  difference (`Row.paper_difference`) under the modes that read its masking
+  ratio. With one seed per row an interval covers the route and traffic
+  noise only, never the spread between training runs; the table says how
+  many seeds each side has.
 - **What damage costs** (for a study with ratios above 0): each row's DS
   at ratio r minus its DS at 0, paired over routes *and* seeds (the same
   trained model at both ratios), with the share of the score kept, and
@@ -21,9 +23,11 @@ What it shows, per damage mode of the study:
   score" question, apart from which row drives better undamaged.
 - The **open-loop proxy** per row and ratio (mean +- std over seeds).
 - Figures: DS against the mask ratio with the 95 % intervals as error bars;
-  the training losses of every row per stage (each seed thin, the mean
-  over seeds thick), which for a study whose rows differ in the
-  pretraining mask ratio is the paper's mask-ratio convergence figure.
+  every row's difference from the reference row with its interval and the
+  paper's difference beside it (a forest plot); the training losses of
+  every row per stage (each seed thin, the mean over seeds thick), which
+  for a study whose rows differ in the pretraining mask ratio is the
+  paper's mask-ratio convergence figure.
 """
 
 from __future__ import annotations
@@ -176,19 +180,39 @@ def difference_table(study: Study, records: Sequence[dict], mode: str) -> str:
   ref = study.reference
   if not ref or ref not in rows:
     return f"(no differences: the reference row {ref!r} has no results)"
-  lines = [f"| row minus {ref} | mask ratio | seeds (row / {ref}) | DS difference | 95 % CI | routes |",
-           "|---|---|---|---|---|---|"]
-  lines += _reference_differences(study, rows, lambda recs: _ratios(study, recs),
-                                  lambda recs, ratio: route_matrix(recs, mode, ratio), DS_RANGE)
+  lines = [f"| row minus {ref} | mask ratio | seeds (row / {ref}) | DS difference | 95 % CI | routes | "
+           "paper's ΔDS (CARLA) |",
+           "|---|---|---|---|---|---|---|"]
+  for spec, ratio, n_row, n_ref, ci in ds_differences(study, records, mode):
+    paper = spec.paper_difference(study.row(ref), ratio) if mode in PAPER_READINGS else None
+    lines.append(_difference_line(spec, ratio, n_row, n_ref, ci) + (" - |" if paper is None else f" {paper:+.2f} |"))
   return "\n".join(lines)
 
 
+Difference = tuple[Row, float, int, int, stats.Interval]  # row, ratio, its seeds, the reference's, the interval
+
+
+def ds_differences(study: Study, records: Sequence[dict], mode: str) -> list[Difference]:
+  """(row, ratio, its seeds, the reference's seeds, the DS difference's interval) of every row but the reference,
+  paired over routes (`seeds_routes_difference_ci`); [] when the reference row has no results."""
+  rows = _by_row(records)
+  if not study.reference or study.reference not in rows:
+    return []
+  return _reference_differences(study, rows, lambda recs: _ratios(study, recs),
+                                lambda recs, ratio: route_matrix(recs, mode, ratio), DS_RANGE)
+
+
+def _difference_line(spec: Row, ratio: float, n_row: int, n_ref: int, ci: stats.Interval) -> str:
+  return f"| {spec.name} | {ratio:g} | {n_row} / {n_ref} | {ci.mean:+.1f} | [{ci.low:+.1f}, {ci.high:+.1f}] | {ci.n} |"
+
+
 def _reference_differences(study: Study, rows: dict[str, list[dict]], ratios_of: Callable, matrix: Callable,
-                           bounds: tuple[float, float]) -> list[str]:
-  """Table lines of each row's `matrix(records, ratio)` minus the reference row's, per ratio of `ratios_of(records)`:
-  the mean, the two-level interval (routes paired, seeds drawn per row) and the number of routes."""
+                           bounds: tuple[float, float]) -> list[Difference]:
+  """Each row's `matrix(records, ratio)` minus the reference row's, per ratio of `ratios_of(records)`, in study
+  order: (row, ratio, the row's seeds, the reference's seeds, the two-level interval: routes paired, seeds drawn
+  per row)."""
   ref = rows[study.reference]
-  lines = []
+  out = []
   for spec in study.rows:
     if spec.name == study.reference or spec.name not in rows:
       continue
@@ -196,10 +220,8 @@ def _reference_differences(study: Study, rows: dict[str, list[dict]], ratios_of:
       a, b = matrix(ref, ratio), matrix(rows[spec.name], ratio)
       if a is None or b is None:
         continue
-      ci = stats.seeds_routes_difference_ci(a, b, bounds=bounds)
-      lines.append(f"| {spec.name} | {ratio:g} | {len(b)} / {len(a)} | {ci.mean:+.1f} | [{ci.low:+.1f}, {ci.high:+.1f}] | "
-                   f"{ci.n} |")
-  return lines
+      out.append((spec, ratio, len(b), len(a), stats.seeds_routes_difference_ci(a, b, bounds=bounds)))
+  return out
 
 
 CHANGE_RANGE = (-100.0, 100.0)  # a difference of two driving scores' range
@@ -241,8 +263,9 @@ def damage_tables(study: Study, records: Sequence[dict], mode: str) -> Optional[
   if ref in rows:
     lines += ["", f"| row's change minus {ref}'s | mask ratio | seeds (row / {ref}) | difference | 95 % CI | routes |",
               "|---|---|---|---|---|---|"]
-    lines += _reference_differences(study, rows, lambda recs: [] if recs[0]["seed"] is None else ratios,
-                                    lambda recs, ratio: damage_change_matrix(recs, mode, ratio), CHANGE_RANGE)
+    lines += [_difference_line(*d) for d in _reference_differences(
+        study, rows, lambda recs: [] if recs[0]["seed"] is None else ratios,
+        lambda recs, ratio: damage_change_matrix(recs, mode, ratio), CHANGE_RANGE)]
   return "\n".join(lines)
 
 
@@ -305,6 +328,55 @@ def plot_ds_vs_ratio(study: Study, records: Sequence[dict], mode: str, path: str
   ax.grid(alpha=0.3)
   ax.legend(fontsize=8)
   fig.tight_layout()
+  fig.savefig(path, dpi=110)
+  plt.close(fig)
+  return path
+
+
+def plot_differences(study: Study, records: Sequence[dict], mode: str, path: str) -> Optional[str]:
+  """Each row's DS minus the reference row's per mask ratio, with its 95 % interval (`ds_differences`), and the
+  paper's difference where it gives one (`Row.paper_difference`, under PAPER_READINGS): a forest plot, one line per
+  row in study order. Hollow markers: rows with one seed (anecdotes). None without differences."""
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  found = ds_differences(study, records, mode)
+  if not found:
+    return None
+  names = [spec.name for spec in study.rows if any(d[0].name == spec.name for d in found)]
+  ratios = sorted({d[1] for d in found})
+  colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+  step = 0.6 / max(len(ratios), 1)
+  height = 1.7 + 0.42 * len(names)
+  fig, ax = plt.subplots(figsize=(6.8, height))
+  ax.axvline(0.0, color="black", linewidth=0.8)
+  paper_shown = False
+  for spec, ratio, n_row, n_ref, ci in found:
+    k = ratios.index(ratio)
+    y = names.index(spec.name) + step * (k - (len(ratios) - 1) / 2)
+    colour = colours[k % len(colours)]
+    ax.errorbar([ci.mean], [y], xerr=[[ci.mean - ci.low], [ci.high - ci.mean]], color=colour, marker="o", capsize=2.5,
+                markerfacecolor=colour if n_row > 1 else "white", linewidth=1.2)
+    paper = spec.paper_difference(study.row(study.reference), ratio) if mode in PAPER_READINGS else None
+    if paper is not None:
+      ax.plot([paper], [y], marker="x", color="black", markersize=7, linestyle="none")
+      paper_shown = True
+  handles = [plt.Line2D([], [], color=colours[k % len(colours)], marker="o", label=f"r = {r:g}")
+             for k, r in enumerate(ratios)]
+  handles.append(plt.Line2D([], [], color="gray", marker="o", markerfacecolor="white", linestyle="none",
+                            label="hollow: one seed"))
+  if paper_shown:
+    handles.append(plt.Line2D([], [], color="black", marker="x", linestyle="none", label="the paper (CARLA)"))
+  seeds = {d[0].name: d[2] for d in found}
+  ax.set_yticks(range(len(names)), [f"{n} ({seeds[n]} seed{'s' if seeds[n] > 1 else ''})" for n in names], fontsize=8)
+  ax.invert_yaxis()
+  ax.set_xlabel(f"DS minus {study.reference}'s ({found[0][3]} seeds), paired over routes; 95 % CI")
+  ax.set_title(f"study {study.name}: differences from {study.reference} ({mode} damage)", fontsize=9)
+  ax.grid(axis="x", alpha=0.3)
+  fig.legend(handles=handles, fontsize=7, loc="lower center", ncol=len(handles), frameon=False)
+  fig.tight_layout(rect=(0.0, 0.3 / height, 1.0, 1.0))  # the legend's strip at the bottom
   fig.savefig(path, dpi=110)
   plt.close(fig)
   return path
@@ -396,6 +468,10 @@ def build_report(study: Study, records: Sequence[dict], figures_dir: Optional[st
     if figures_dir and records:
       figures.append(plot_ds_vs_ratio(study, records, mode, os.path.join(figures_dir, f"ds_vs_ratio_{mode}.png")))
       lines += [f"![DS vs mask ratio, {mode}](figures/ds_vs_ratio_{mode}.png)", ""]
+      differences = plot_differences(study, records, mode, os.path.join(figures_dir, f"differences_{mode}.png"))
+      if differences:
+        figures.append(differences)
+        lines += [f"![differences from {study.reference}, {mode}](figures/differences_{mode}.png)", ""]
   if figures_dir:
     for stage in STAGES:
       fig = plot_training(study, records, stage, os.path.join(figures_dir, f"training_{stage}.png"))

@@ -28,6 +28,7 @@ row), the training seeds, the evaluation, and its rows:
     variant = "maskfuser"                # a key of mfjax.configs.VARIANTS, or "expert"
     paper = "Table I: MaskFuser"
     paper_ds = {"0.0" = 49.05}           # the paper's DS per mask ratio, shown beside ours
+    paper_delta_ds = {"0.0" = -2.07}     # or the paper's DS minus its reference row's (Table III's ΔDS)
     pretrain = true                      # stage 1 before imitation
     imitation_set = []                   # overrides of the imitation stage only (also set, pretrain_set)
     seeds = [0]                          # optional: a subset of the study's seeds
@@ -74,6 +75,8 @@ class Row:
   imitation_set: tuple[str, ...] = ()
   seeds: Optional[tuple[int, ...]] = None  # None: the study's seeds (a subset of them)
   paper_ds: tuple[tuple[float, float], ...] = ()  # (mask ratio, the paper's DS on CARLA's LongSet6), for the report
+  # (mask ratio, the paper's DS minus its reference row's), where the paper gives differences only (Table III)
+  paper_delta_ds: tuple[tuple[float, float], ...] = ()
   finetune_steps: int = 0  # > 0: a 'finetune' stage after imitation, initialised from it (beyond the budget)
   finetune_set: tuple[str, ...] = ()  # overrides of the finetune stage (after imitation_set)
 
@@ -83,6 +86,15 @@ class Row:
 
   def paper_score(self, ratio: float) -> Optional[float]:
     return dict(self.paper_ds).get(float(ratio))
+
+  def paper_difference(self, reference: "Row", ratio: float) -> Optional[float]:
+    """The paper's DS of this row minus `reference`'s at `ratio`: its `paper_delta_ds`, else the difference of
+    the two rows' `paper_ds`; None where the paper has neither."""
+    delta = dict(self.paper_delta_ds).get(float(ratio))
+    if delta is not None:
+      return delta
+    mine, theirs = self.paper_score(ratio), reference.paper_score(ratio)
+    return None if mine is None or theirs is None else mine - theirs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -189,11 +201,11 @@ def _fields(cls, values: dict, where: str) -> dict:
     raise StudyError(f"{where}: unknown field(s) {unknown}; fields are {sorted(names)}")
   out = {}
   for key, value in values.items():
-    if key == "paper_ds":
+    if key in ("paper_ds", "paper_delta_ds"):
       try:
         value = tuple(sorted((float(k), float(v)) for k, v in value.items()))
       except (AttributeError, ValueError):
-        raise StudyError(f"{where}: paper_ds must map mask ratios to scores, e.g. {{\"0.0\" = 49.05}}") from None
+        raise StudyError(f"{where}: {key} must map mask ratios to scores, e.g. {{\"0.0\" = 49.05}}") from None
     out[key] = tuple(value) if isinstance(value, list) else value
   return out
 
@@ -248,6 +260,15 @@ def validate(study: Study, where: str) -> None:
     check(isinstance(row.finetune_steps, int) and row.finetune_steps >= 0,
           f"row {row.name!r}: finetune_steps must be an int >= 0, got {row.finetune_steps!r}")
     check(row.finetune_steps > 0 or not row.finetune_set, f"row {row.name!r}: finetune_set without finetune_steps")
+    check(not row.paper_delta_ds or (study.reference and row.name != study.reference),
+          f"row {row.name!r}: paper_delta_ds is a difference from the study's reference row, "
+          + ("and this is that row" if row.name == study.reference else "and the study names no reference"))
+    if study.reference and row.name != study.reference:
+      reference = study.row(study.reference)
+      for ratio, delta in row.paper_delta_ds:
+        mine, theirs = row.paper_score(ratio), reference.paper_score(ratio)
+        check(mine is None or theirs is None or abs(mine - theirs - delta) < 0.005,
+              f"row {row.name!r}: paper_delta_ds {delta} at r={ratio:g} disagrees with paper_ds ({mine} - {theirs})")
     if not row.trained:
       check(not (row.set or row.pretrain_set or row.imitation_set or row.finetune_steps),
             f"row {row.name!r}: the expert takes no overrides and no fine-tuning")

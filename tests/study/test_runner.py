@@ -25,7 +25,8 @@ def _study(**changes):
                                                    "mask_ratios": [0.0, 0.5], "damage": ["patch", "token"],
                                                    "open_loop_frames": 8},
           "rows": [{"name": "expert", "variant": "expert"}, {"name": "maskfuser", "paper_ds": {"0.0": 12.5, "0.5": 12.5}},
-                   {"name": "transfuser", "variant": "transfuser", "pretrain": False}]}
+                   {"name": "transfuser", "variant": "transfuser", "pretrain": False, "paper_ds": {"0.5": 10.0},
+                    "paper_delta_ds": {"0.0": -3.0}}]}
   data.update(changes)
   return parse_study(data)
 
@@ -380,7 +381,11 @@ def test_the_report_tables_agree_with_numpy_on_the_records(tmp_path):
   # transfuser minus maskfuser, paired over the 4 routes, 2 seeds each (identical, so the seed level adds nothing)
   per_route_at = lambda a, r: np.array([np.mean([_ds(a, r, i, k) for k in range(2)]) for i in range(ROUTES)])
   ci = stats.paired_difference_ci(per_route_at("maskfuser", 0.0), per_route_at("transfuser", 0.0))
-  assert f"| transfuser | 0 | 2 / 2 | {ci.mean:+.1f} | [{ci.low:+.1f}, {ci.high:+.1f}] | 4 |" in text
+  # ... beside the paper's difference: given at 0 (paper_delta_ds), the two rows' paper_ds apart at 0.5
+  assert f"| transfuser | 0 | 2 / 2 | {ci.mean:+.1f} | [{ci.low:+.1f}, {ci.high:+.1f}] | 4 | -3.00 |" in text
+  ci_half = stats.paired_difference_ci(per_route_at("maskfuser", 0.5), per_route_at("transfuser", 0.5))
+  assert f"| transfuser | 0.5 | 2 / 2 | {ci_half.mean:+.1f} | [{ci_half.low:+.1f}, {ci_half.high:+.1f}] | 4 | -2.50 |" \
+      in text
   assert "| expert |  | 1 | 0 |" in text and "## Damage `token`" in text
   assert "| transfuser |" not in text.split("## Damage `token`")[1].split("### Paired")[0]  # no token row for it
   # what damage costs: each seed's per-route DS at 0.5 minus at 0, then transfuser's change minus maskfuser's
@@ -400,8 +405,11 @@ def test_the_report_tables_agree_with_numpy_on_the_records(tmp_path):
                              "damage": ["patch", "camera_drop"], "open_loop_frames": 8})
   text = build_report(drops, _run_all(drops, tmp_path / "drops", Fakes()))["markdown"]
   assert "## Damage `camera_drop`" in text and text.count("| 12.50 |") == 2
+  drop_differences = text.split("## Damage `camera_drop`")[1].split("### Paired differences")[1].split("###")[0]
+  assert "| transfuser | 0 | 2 / 2 |" in drop_differences and " -3.00 |" not in drop_differences
   assert sorted(os.path.basename(p) for p in report["figures"]) == [
-      "ds_vs_ratio_patch.png", "ds_vs_ratio_token.png", "training_imitation.png", "training_pretrain.png"]
+      "differences_patch.png", "differences_token.png", "ds_vs_ratio_patch.png", "ds_vs_ratio_token.png",
+      "training_imitation.png", "training_pretrain.png"]
   assert all(os.path.getsize(p) > 10_000 for p in report["figures"])
 
 

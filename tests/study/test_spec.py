@@ -64,6 +64,12 @@ def test_cells_seeds_overrides_and_damage_per_row():
     ({"rows": [{"name": "a", "finetune_steps": -1}]}, "finetune_steps must be an int >= 0"),
     ({"rows": [{"name": "a", "finetune_steps": 2, "finetune_set": ["train.nope=1"]}]}, "row 'a' finetune: "),
     ({"rows": [{"name": "e", "variant": "expert", "finetune_steps": 2}]}, "no fine-tuning"),
+    ({"rows": [{"name": "a", "paper_delta_ds": {"0.0": -1.0}}]}, "paper_delta_ds .*names no reference"),
+    ({"rows": [{"name": "a", "paper_delta_ds": {"0.0": -1.0}}], "reference": "a"}, "and this is that row"),
+    ({"rows": [{"name": "a", "paper_ds": {"0.0": 40.0}}, {"name": "b", "paper_ds": {"0.0": 30.0},
+                                                           "paper_delta_ds": {"0.0": -5.0}}], "reference": "a"},
+     "paper_delta_ds -5.0 at r=0 disagrees with paper_ds \\(30.0 - 40.0\\)"),
+    ({"rows": [{"name": "a", "paper_delta_ds": [1.0]}]}, "paper_delta_ds must map mask ratios"),
 ])
 def test_a_bad_study_is_refused_naming_the_field(change, message):
   data = _minimal(**change)
@@ -71,6 +77,22 @@ def test_a_bad_study_is_refused_naming_the_field(change, message):
     data["reference"] = ""
   with pytest.raises(StudyError, match=message):
     parse_study(data, "t.toml")
+
+
+def test_the_papers_difference_is_given_or_derived_from_both_rows_scores():
+  study = parse_study(_minimal(rows=[
+      {"name": "maskfuser", "paper_ds": {"0.0": 48.0, "0.5": 30.0}},
+      {"name": "transfuser", "variant": "transfuser", "pretrain": False, "paper_ds": {"0.5": 20.0},
+       "paper_delta_ds": {"0.0": -5.5}},
+      {"name": "late", "variant": "late_transfuser", "pretrain": False}]))
+  reference, transfuser, late = (study.row(n) for n in ("maskfuser", "transfuser", "late"))
+  assert transfuser.paper_difference(reference, 0.0) == -5.5  # given
+  assert transfuser.paper_difference(reference, 0.5) == -10.0  # 20.0 - 30.0
+  assert late.paper_difference(reference, 0.0) is None and transfuser.paper_difference(reference, 0.25) is None
+  fusion = load_study("fusion")  # Table III: MBT + shared ViT 48.07 DS, the other rows as differences from it
+  assert fusion.row("none_cnn").paper_difference(fusion.row(fusion.reference), 0.0) == -15.09
+  assert all(r.paper_difference(fusion.row(fusion.reference), 0.0) is not None
+             for r in fusion.rows if r.name != fusion.reference)
 
 
 def test_a_study_file_must_parse_and_match_its_name(tmp_path):
