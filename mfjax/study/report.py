@@ -4,6 +4,9 @@
     write_report(study, "results")               # results/<study>/REPORT.md and figures/*.png
 
 What it shows, per damage mode of the study:
+- **Beside the paper**: one line per row, its mean DS and its difference
+  from the reference per mask ratio, with the paper's numbers in
+  parentheses (`summary_table`), for the README.
 - **Driving score** per row and mask ratio: the mean over training seeds of
   each seed's DS (every route and repeat), the std over seeds (n = seeds;
   "-" for one seed), and a 95 % interval from the two-level bootstrap of
@@ -150,6 +153,39 @@ def _per_seed(records: Sequence[dict], mode: str, ratio: float) -> str:
   if not values or values[0][0] is None:
     return "-"
   return ", ".join(f"s{seed} {ds:.1f}" for seed, ds in values)
+
+
+def summary_table(study: Study, records: Sequence[dict], mode: str) -> str:
+  """One line per row: its seeds, and per mask ratio its mean DS over seeds and its difference from the reference
+  row with the 95 % interval (the tables below), each with the paper's number in parentheses where it has one (its
+  DS, or its difference: `Row.paper_difference`). The table to set beside the paper's."""
+  rows = _by_row(records)
+  ref = study.reference if study.reference in rows else ""
+  differences = {(spec.name, ratio): ci for spec, ratio, _, _, ci in ds_differences(study, records, mode)}
+  ratios = list(study.evaluation.mask_ratios)
+  reads_paper = mode in PAPER_READINGS
+  header = "| row | paper | seeds | " + " | ".join(f"DS r={r:g}" + (f" | minus {ref} r={r:g}" if ref else "") for r in ratios)
+  lines = [header + " |", "|---|---|---|" + "---|" * (len(ratios) * (2 if ref else 1))]
+  for spec in study.rows:
+    recs = rows.get(spec.name)
+    if not recs:
+      continue
+    matrices = [route_matrix(recs, mode, r) if r in _ratios(study, recs) else None for r in ratios]
+    if all(m is None for m in matrices):
+      continue  # not evaluated under this mode (token masking without joint tokens)
+    seeds = "-" if recs[0]["seed"] is None else str(len(recs))
+    cells = []
+    for ratio, matrix in zip(ratios, matrices):
+      paper = spec.paper_score(ratio) if reads_paper else None
+      cells.append("-" if matrix is None else
+                   f"{_seed_means(recs, mode, ratio, 'ds').mean():.1f}" + ("" if paper is None else f" ({paper:.2f})"))
+      if ref:
+        ci = differences.get((spec.name, ratio))
+        paper = spec.paper_difference(study.row(ref), ratio) if reads_paper and spec.name != ref else None
+        cells.append("-" if ci is None else
+                     f"{ci.mean:+.1f} [{ci.low:+.1f}, {ci.high:+.1f}]" + ("" if paper is None else f" ({paper:+.2f})"))
+    lines.append(f"| {spec.name} | {spec.paper} | {seeds} | " + " | ".join(cells) + " |")
+  return "\n".join(lines)
 
 
 def driving_table(study: Study, records: Sequence[dict], mode: str) -> str:
@@ -452,7 +488,11 @@ def build_report(study: Study, records: Sequence[dict], figures_dir: Optional[st
   if figures_dir:
     os.makedirs(figures_dir, exist_ok=True)
   for mode in study.evaluation.damage:
-    lines += [f"## Damage `{mode}`", "", "### Driving score", "", driving_table(study, records, mode), "",
+    lines += [f"## Damage `{mode}`", "", "### Beside the paper", "",
+              "Mean DS over seeds, and the difference from the reference row with its 95 % interval (the tables "
+              "below); in parentheses the paper's DS or difference (CARLA) where it gives one.", "",
+              summary_table(study, records, mode), "",
+              "### Driving score", "", driving_table(study, records, mode), "",
               "### Paired differences", "", difference_table(study, records, mode), ""]
     kept = damage_tables(study, records, mode)
     if kept and records:

@@ -383,6 +383,7 @@ def test_the_report_tables_agree_with_numpy_on_the_records(tmp_path):
   ci = stats.paired_difference_ci(per_route_at("maskfuser", 0.0), per_route_at("transfuser", 0.0))
   # ... beside the paper's difference: given at 0 (paper_delta_ds), the two rows' paper_ds apart at 0.5
   assert f"| transfuser | 0 | 2 / 2 | {ci.mean:+.1f} | [{ci.low:+.1f}, {ci.high:+.1f}] | 4 | -3.00 |" in text
+  ci0 = ci
   ci_half = stats.paired_difference_ci(per_route_at("maskfuser", 0.5), per_route_at("transfuser", 0.5))
   assert f"| transfuser | 0.5 | 2 / 2 | {ci_half.mean:+.1f} | [{ci_half.low:+.1f}, {ci_half.high:+.1f}] | 4 | -2.50 |" \
       in text
@@ -398,6 +399,14 @@ def test_the_report_tables_agree_with_numpy_on_the_records(tmp_path):
   ci = stats.paired_difference_ci(change("maskfuser"), change("transfuser"))
   assert ci.mean == pytest.approx(-10.0)
   assert f"| transfuser | 0.5 | 2 / 2 | {ci.mean:+.1f} | [{ci.low:+.1f}, {ci.high:+.1f}] | 4 |" in text
+  # the summary beside the paper: the same numbers, one line per row, the paper's in parentheses
+  ds0 = lambda a: per_route_at(a, 0.0).mean()
+  assert f"| maskfuser |  | 2 | {ds0('maskfuser'):.1f} (12.50) | - | {ds:.1f} (12.50) | - |" in text
+  assert (f"| transfuser |  | 2 | {ds0('transfuser'):.1f} | {ci0.mean:+.1f} [{ci0.low:+.1f}, {ci0.high:+.1f}] (-3.00) | "
+          f"{per_route_at('transfuser', 0.5).mean():.1f} (10.00) | "
+          f"{ci_half.mean:+.1f} [{ci_half.low:+.1f}, {ci_half.high:+.1f}] (-2.50) |") in text
+  assert f"| expert |  | - | {ds0('expert'):.1f} | {ds0('expert') - ds0('maskfuser'):+.1f} [" in text  # at r = 0 only
+  assert next(line for line in text.splitlines() if line.startswith('| expert |  | - |')).endswith('| - | - |')
   assert "waypoint_l1_m" in text
   assert text.count("| 12.50 |") == 4  # the paper's DS beside ours: maskfuser at 2 ratios x 2 damage modes
   # ... and not under a sensor drop, a condition the paper has no score for
