@@ -164,8 +164,8 @@ def summary_table(study: Study, records: Sequence[dict], mode: str) -> str:
   differences = {(spec.name, ratio): ci for spec, ratio, _, _, ci in ds_differences(study, records, mode)}
   ratios = list(study.evaluation.mask_ratios)
   reads_paper = mode in PAPER_READINGS
-  header = "| row | paper | seeds | " + " | ".join(f"DS r={r:g}" + (f" | minus {ref} r={r:g}" if ref else "") for r in ratios)
-  lines = [header + " |", "|---|---|---|" + "---|" * (len(ratios) * (2 if ref else 1))]
+  columns = [c for r in ratios for c in [f"DS r={r:g}"] + ([f"minus {ref} r={r:g}"] if ref else [])]
+  lines = ["| row | paper | seeds | " + " | ".join(columns) + " |", "|---|---|---|" + "---|" * len(columns)]
   for spec in study.rows:
     recs = rows.get(spec.name)
     if not recs:

@@ -402,7 +402,8 @@ def test_the_report_tables_agree_with_numpy_on_the_records(tmp_path):
   # the summary beside the paper: the same numbers, one line per row, the paper's in parentheses
   ds0 = lambda a: per_route_at(a, 0.0).mean()
   assert f"| maskfuser |  | 2 | {ds0('maskfuser'):.1f} (12.50) | - | {ds:.1f} (12.50) | - |" in text
-  assert (f"| transfuser |  | 2 | {ds0('transfuser'):.1f} | {ci0.mean:+.1f} [{ci0.low:+.1f}, {ci0.high:+.1f}] (-3.00) | "
+  assert (f"| transfuser |  | 2 | {ds0('transfuser'):.1f} | "
+          f"{ci0.mean:+.1f} [{ci0.low:+.1f}, {ci0.high:+.1f}] (-3.00) | "
           f"{per_route_at('transfuser', 0.5).mean():.1f} (10.00) | "
           f"{ci_half.mean:+.1f} [{ci_half.low:+.1f}, {ci_half.high:+.1f}] (-2.50) |") in text
   assert f"| expert |  | - | {ds0('expert'):.1f} | {ds0('expert') - ds0('maskfuser'):+.1f} [" in text  # at r = 0 only
