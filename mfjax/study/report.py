@@ -23,7 +23,9 @@ What it shows, per damage mode of the study:
   at ratio r minus its DS at 0, paired over routes *and* seeds (the same
   trained model at both ratios), with the share of the score kept, and
   that change minus the reference row's: the paper's "keeps more of its
-  score" question, apart from which row drives better undamaged.
+  score" question, apart from which row drives better undamaged. First
+  one line per row beside the paper's (`change_summary_table`), then at
+  length.
 - The **open-loop proxy** per row and ratio (mean +- std over seeds).
 - Figures: DS against the mask ratio with the 95 % intervals as error bars;
   every row's difference from the reference row with its interval and the
@@ -182,8 +184,7 @@ def summary_table(study: Study, records: Sequence[dict], mode: str) -> str:
       if ref:
         ci = differences.get((spec.name, ratio))
         paper = spec.paper_difference(study.row(ref), ratio) if reads_paper and spec.name != ref else None
-        cells.append("-" if ci is None else
-                     f"{ci.mean:+.1f} [{ci.low:+.1f}, {ci.high:+.1f}]" + ("" if paper is None else f" ({paper:+.2f})"))
+        cells.append("-" if ci is None else _interval_cell(ci, paper))
     lines.append(f"| {spec.name} | {spec.paper} | {seeds} | " + " | ".join(cells) + " |")
   return "\n".join(lines)
 
@@ -303,6 +304,55 @@ def damage_tables(study: Study, records: Sequence[dict], mode: str) -> Optional[
         study, rows, lambda recs: [] if recs[0]["seed"] is None else ratios,
         lambda recs, ratio: damage_change_matrix(recs, mode, ratio), CHANGE_RANGE)]
   return "\n".join(lines)
+
+
+def _paper_change(spec: Row, ratio: float) -> Optional[float]:
+  """The paper's DS of a row at `ratio` minus its DS at 0, where it gives both."""
+  damaged, zero = spec.paper_score(ratio), spec.paper_score(0.0)
+  return None if damaged is None or zero is None else damaged - zero
+
+
+def change_summary_table(study: Study, records: Sequence[dict], mode: str) -> Optional[str]:
+  """One line per trained row: per mask ratio above 0, what damage costs it (DS at r minus DS at 0, paired over
+  routes and seeds) and that change minus the reference row's, each with its 95 % interval and the paper's
+  number in parentheses where it gives both scores (`damage_tables` has them at length). None without ratios > 0."""
+  ratios = [r for r in study.evaluation.mask_ratios if r > 0]
+  if not ratios:
+    return None
+  rows = _by_row(records)
+  ref = study.reference if study.reference in rows else ""
+  relative = {}
+  if ref:
+    relative = {(spec.name, ratio): ci for spec, ratio, _, _, ci in _reference_differences(
+        study, rows, lambda recs: [] if recs[0]["seed"] is None else ratios,
+        lambda recs, ratio: damage_change_matrix(recs, mode, ratio), CHANGE_RANGE)}
+  reads_paper = mode in PAPER_READINGS
+  columns = [c for r in ratios for c in [f"change r={r:g}"] + ([f"minus {ref}'s r={r:g}"] if ref else [])]
+  lines = ["| row | seeds | " + " | ".join(columns) + " |", "|---|---|" + "---|" * len(columns)]
+  for spec in study.rows:
+    recs = rows.get(spec.name, [])
+    if not recs or recs[0]["seed"] is None:
+      continue
+    changes = [damage_change_matrix(recs, mode, r) for r in ratios]
+    if all(c is None for c in changes):
+      continue
+    cells = []
+    for ratio, change in zip(ratios, changes):
+      paper = _paper_change(spec, ratio) if reads_paper else None
+      cells.append("-" if change is None else _interval_cell(stats.seeds_routes_mean_ci(change, bounds=CHANGE_RANGE),
+                                                             paper))
+      if ref:
+        theirs = _paper_change(study.row(ref), ratio) if reads_paper and spec.name != ref else None
+        paper = None if paper is None or theirs is None else paper - theirs
+        ci = relative.get((spec.name, ratio))
+        cells.append("-" if ci is None else _interval_cell(ci, paper))
+    lines.append(f"| {spec.name} | {len(recs)} | " + " | ".join(cells) + " |")
+  return "\n".join(lines)
+
+
+def _interval_cell(ci: stats.Interval, paper: Optional[float]) -> str:
+  """'+1.2 [-3.4, +5.6]', with ' (+0.78)' for the paper's number where there is one."""
+  return f"{ci.mean:+.1f} [{ci.low:+.1f}, {ci.high:+.1f}]" + ("" if paper is None else f" ({paper:+.2f})")
 
 
 def open_loop_table(study: Study, records: Sequence[dict], mode: str) -> Optional[str]:
@@ -497,7 +547,10 @@ def build_report(study: Study, records: Sequence[dict], figures_dir: Optional[st
     kept = damage_tables(study, records, mode)
     if kept and records:
       lines += ["### What damage costs", "",
-                "Each row's DS at a mask ratio minus its DS at 0, paired over routes and seeds (the same trained "
+                "Beside the paper: each row's DS at r minus its DS at 0, and that change minus "
+                f"{study.reference}'s, with 95 % intervals; in parentheses the paper's, where it gives both scores.",
+                "", change_summary_table(study, records, mode), "",
+                "At length: each row's DS at a mask ratio minus its DS at 0, paired over routes and seeds (the same trained "
                 f"model at both ratios), and the share of its score it keeps; below, that change minus "
                 f"{study.reference}'s, where above 0 means the row loses less."
                 + (" Under a sensor drop, ratio 0 is the drop alone and r blanks the other sensor's patches."

@@ -396,9 +396,15 @@ def test_the_report_tables_agree_with_numpy_on_the_records(tmp_path):
   assert ci.mean == pytest.approx(-0.5 * (40 + 5 * 1.5)) and ci.low < ci.mean < ci.high
   assert f"| maskfuser | 2 | 0.5 | {per_route_at('maskfuser', 0.0).mean():.1f} | {ds:.1f} | {ci.mean:+.1f} | " \
          f"[{ci.low:+.1f}, {ci.high:+.1f}] | {kept:.0f} % |" in text
+  kept_ci = ci
   ci = stats.paired_difference_ci(change("maskfuser"), change("transfuser"))
   assert ci.mean == pytest.approx(-10.0)
   assert f"| transfuser | 0.5 | 2 / 2 | {ci.mean:+.1f} | [{ci.low:+.1f}, {ci.high:+.1f}] | 4 |" in text
+  # ... and one line per row beside the paper's change (maskfuser's paper_ds: 12.5 at both ratios; transfuser has
+  # no paper score at 0, so no paper change)
+  interval = lambda c: f"{c.mean:+.1f} [{c.low:+.1f}, {c.high:+.1f}]"  # noqa: E731
+  assert f"| maskfuser | 2 | {interval(kept_ci)} (+0.00) | - |" in text
+  assert f"| transfuser | 2 | {interval(stats.mean_ci(change('transfuser')))} | {interval(ci)} |" in text
   # the summary beside the paper: the same numbers, one line per row, the paper's in parentheses
   ds0 = lambda a: per_route_at(a, 0.0).mean()
   assert f"| maskfuser |  | 2 | {ds0('maskfuser'):.1f} (12.50) | - | {ds:.1f} (12.50) | - |" in text
