@@ -4,6 +4,8 @@ before a table of what damage costs).
 
 So a record committed without rebuilding its report (`python -m experiments.study NAME --report`), or a README
 table left behind by a rebuilt one, fails here. Figures are not rebuilt (their lines are left out of the compare).
+The intervals come from numpy's seeded `Generator.integers` (`mfjax.eval.stats`): a numpy release that changed that
+stream would move them in the last digit, and the reports would be rebuilt then.
 """
 
 import os
