@@ -6,6 +6,7 @@
     python -m experiments.study main --rows maskfuser --seeds 0
     python -m experiments.study main --cells transfuser-s1
     python -m experiments.study main --report                  # results/main/REPORT.md + figures, from results alone
+    python -m experiments.study main --report --readme README.md   # ... and README's tables of `main`
 
 A cell (row x seed) trains its stages (runs/study/<study>/<cell>/, out of
 git), evaluates them in closed loop and open loop, and writes
@@ -42,6 +43,8 @@ def main(argv=None) -> int:
   parser.add_argument("--seeds", type=_ints, default=None, help="only these seeds (comma-separated)")
   parser.add_argument("--cells", type=_names, default=None, help="only these cells, e.g. maskfuser-s0,expert")
   parser.add_argument("--report", action="store_true", help="build results/<study>/REPORT.md from the results")
+  parser.add_argument("--readme", default=None, metavar="PATH",
+                      help="with --report: also rebuild this study's tables in PATH (after `<!-- STUDY MODE -->` lines)")
   parser.add_argument("--dry_run", action="store_true", help="print the cells and their stages; run nothing")
   parser.add_argument("--runs_root", default="runs/study", help="where cells train (default runs/study)")
   parser.add_argument("--results_root", default="results", help="where cell records go (default results)")
@@ -60,12 +63,26 @@ def main(argv=None) -> int:
   if not args.study:
     parser.error("name a study (or --list)")
   study = load_study(args.study)
+  if args.readme and not args.report:
+    parser.error("--readme goes with --report")
   if args.report:
     from mfjax.study import write_report
 
     report = write_report(study, args.results_root)
     print(report["markdown"])
     print(f"wrote {args.results_root}/{study.name}/REPORT.md and {len(report['figures'])} figures")
+    if args.readme:
+      import os
+
+      from mfjax.study.report import refresh_tables
+
+      with open(args.readme) as f:
+        text = f.read()
+      tmp = f"{args.readme}.partial"
+      with open(tmp, "w") as f:
+        f.write(refresh_tables(text, args.results_root, only=study.name))
+      os.replace(tmp, args.readme)
+      print(f"rebuilt {study.name}'s tables in {args.readme}")
     return 0
   cells = ([study.cell(n) for n in args.cells] if args.cells else study.cells(args.rows, args.seeds))
   if args.dry_run:

@@ -2,6 +2,7 @@
 
     report = build_report(study, records)        # {'markdown': ..., 'figures': [...]}
     write_report(study, "results")               # results/<study>/REPORT.md and figures/*.png
+    readme = refresh_tables(readme, "results")   # the tables after `<!-- STUDY MODE -->` lines, rebuilt
 
 What it shows, per damage mode of the study:
 - **Beside the paper**: one line per row, its mean DS and its difference
@@ -39,6 +40,7 @@ from __future__ import annotations
 
 import glob
 import os
+import re
 from collections import defaultdict
 from collections.abc import Callable, Sequence
 from typing import Optional
@@ -47,7 +49,7 @@ import numpy as np
 
 from mfjax.eval import stats
 from mfjax.study.cell import read_record
-from mfjax.study.spec import STAGES, Row, Study
+from mfjax.study.spec import STAGES, Row, Study, load_study
 
 OPEN_LOOP_METRICS = ("waypoint_l1_m", "bev_miou", "semantics_miou", "depth_l1_m")  # mfjax.eval.open_loop's
 DS_RANGE = (0.0, 100.0)  # a driving score's range: the seed-spread correction is clipped to it
@@ -578,6 +580,29 @@ def build_report(study: Study, records: Sequence[dict], figures_dir: Optional[st
   if wall:
     lines += ["Wall time per cell (median s): " + ", ".join(f"{k} {np.median(v):.0f}" for k, v in wall.items()), ""]
   return {"markdown": "\n".join(lines), "figures": figures}
+
+
+# A table of a study's report in another document (the README): the line before it names the study and damage
+# mode, and 'cost' for what damage costs (`change_summary_table`) instead of the table beside the paper.
+TABLE_MARKER = re.compile(r"<!-- (\w+) (\w+)( cost)? -->")
+
+
+def refresh_tables(text: str, results_root: str = "results", only: Optional[str] = None) -> str:
+  """`text` with the table after each TABLE_MARKER line rebuilt from the committed records (every study's, or
+  study `only`'s): `summary_table`, or `change_summary_table` after a 'cost' marker."""
+  lines, out, i = text.split("\n"), [], 0
+  while i < len(lines):
+    out.append(lines[i])
+    marker = TABLE_MARKER.fullmatch(lines[i])
+    i += 1
+    if marker is None or (only is not None and marker.group(1) != only):
+      continue
+    study = load_study(marker.group(1))
+    table_of = change_summary_table if marker.group(3) else summary_table
+    out.extend((table_of(study, load_records(study, results_root), marker.group(2)) or "").split("\n"))
+    while i < len(lines) and lines[i].startswith("|"):  # the table as it was
+      i += 1
+  return "\n".join(out)
 
 
 def write_report(study: Study, results_root: str = "results") -> dict:

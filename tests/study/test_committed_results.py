@@ -8,13 +8,14 @@ The intervals come from numpy's seeded `Generator.integers` (`mfjax.eval.stats`)
 stream would move them in the last digit, and the reports would be rebuilt then.
 """
 
+import difflib
 import os
 import re
 
 import pytest
 
 from mfjax.study import build_report, load_study, study_names
-from mfjax.study.report import change_summary_table, load_records, summary_table
+from mfjax.study.report import TABLE_MARKER, load_records, refresh_tables, summary_table
 from mfjax.study.spec import STUDIES_DIR
 
 ROOT = os.path.dirname(STUDIES_DIR)
@@ -44,19 +45,18 @@ def test_each_committed_report_is_what_its_records_give(name):
 
 def test_the_readme_tables_are_the_reports():
   with open(os.path.join(ROOT, "README.md")) as f:
-    lines = f.read().splitlines()
-  markers = [(i, m.group(1), m.group(2), m.group(3)) for i, line in enumerate(lines)
-             if (m := re.fullmatch(r"<!-- (\w+) (\w+)( cost)? -->", line))]
-  assert {(name, bool(cost)) for _, name, _, cost in markers} >= {
-      ("damage", False), ("fusion", False), ("pretrain", False), ("damage", True)}
-  for i, name, mode, cost in markers:
-    table = []
-    for line in lines[i + 1:]:
-      if not line.startswith("|"):
-        break
-      table.append(line)
-    study = load_study(name)
-    table_of = change_summary_table if cost else summary_table
-    assert "\n".join(table) == table_of(study, load_records(study, RESULTS), mode), (
-        f"README.md's table after '{lines[i]}' is not `{name}`'s report: paste its "
-        + ("'What damage costs' table" if cost else "'Beside the paper' table") + f" from results/{name}/REPORT.md")
+    readme = f.read()
+  markers = {(m.group(1), bool(m.group(3))) for m in TABLE_MARKER.finditer(readme)}
+  assert markers >= {("damage", False), ("fusion", False), ("pretrain", False), ("damage", True)}
+  rebuilt = refresh_tables(readme, RESULTS)
+  stale = [line for line in difflib.unified_diff(readme.splitlines(), rebuilt.splitlines(), lineterm="", n=0)
+           if line.startswith(("-|", "+|"))]
+  assert not stale, ("README.md's tables are not the reports': run `python -m experiments.study NAME --report "
+                     "--readme README.md`\n" + "\n".join(stale[:6]))
+
+
+def test_refreshing_replaces_only_the_marked_tables():
+  table = summary_table(load_study("pretrain"), load_records(load_study("pretrain"), RESULTS), "patch")
+  text = "intro\n\n<!-- pretrain patch -->\n| old | table |\n|---|---|\n\nafter\n| an unmarked | table |\n"
+  assert refresh_tables(text, RESULTS) == f"intro\n\n<!-- pretrain patch -->\n{table}\n\nafter\n| an unmarked | table |\n"
+  assert refresh_tables(text, RESULTS, only="fusion") == text
