@@ -60,3 +60,25 @@ def test_refreshing_replaces_only_the_marked_tables():
   text = "intro\n\n<!-- pretrain patch -->\n| old | table |\n|---|---|\n\nafter\n| an unmarked | table |\n"
   assert refresh_tables(text, RESULTS) == f"intro\n\n<!-- pretrain patch -->\n{table}\n\nafter\n| an unmarked | table |\n"
   assert refresh_tables(text, RESULTS, only="fusion") == text
+
+
+def test_the_report_cli_rebuilds_that_studys_readme_tables(tmp_path, capsys):
+  import shutil
+
+  from experiments.study import main
+
+  results = tmp_path / "results"
+  (results / "pretrain").mkdir(parents=True)
+  for record in os.listdir(os.path.join(RESULTS, "pretrain")):
+    if record.endswith(".json"):
+      shutil.copy(os.path.join(RESULTS, "pretrain", record), results / "pretrain")
+  readme = tmp_path / "README.md"
+  stale = "<!-- pretrain patch -->\n| stale |\n\n<!-- fusion patch -->\n| stale too |\n"
+  readme.write_text(stale)
+  with pytest.raises(SystemExit):
+    main(["pretrain", "--readme", str(readme)])  # --readme without --report
+  assert main(["pretrain", "--report", "--readme", str(readme), "--results_root", str(results)]) == 0
+  table = summary_table(load_study("pretrain"), load_records(load_study("pretrain"), RESULTS), "patch")
+  assert readme.read_text() == f"<!-- pretrain patch -->\n{table}\n\n<!-- fusion patch -->\n| stale too |\n"
+  assert (results / "pretrain" / "REPORT.md").read_text() == open(os.path.join(RESULTS, "pretrain", "REPORT.md")).read()
+  assert "rebuilt pretrain's tables in" in capsys.readouterr().out
