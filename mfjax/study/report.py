@@ -159,13 +159,16 @@ def _per_seed(records: Sequence[dict], mode: str, ratio: float) -> str:
   return ", ".join(f"s{seed} {ds:.1f}" for seed, ds in values)
 
 
-def summary_table(study: Study, records: Sequence[dict], mode: str) -> str:
+def summary_table(study: Study, records: Sequence[dict], mode: str,
+                  differences: Optional[list["Difference"]] = None) -> str:
   """One line per row: its seeds, and per mask ratio its mean DS over seeds and its difference from the reference
   row with the 95 % interval (the tables below), each with the paper's number in parentheses where it has one (its
   DS, or its difference: `Row.paper_difference`). The table to set beside the paper's."""
   rows = _by_row(records)
   ref = study.reference if study.reference in rows else ""
-  differences = {(spec.name, ratio): ci for spec, ratio, _, _, ci in ds_differences(study, records, mode)}
+  if differences is None:
+    differences = ds_differences(study, records, mode)
+  differences = {(spec.name, ratio): ci for spec, ratio, _, _, ci in differences}
   ratios = list(study.evaluation.mask_ratios)
   reads_paper = mode in PAPER_READINGS
   columns = [c for r in ratios for c in [f"DS r={r:g}"] + ([f"minus {ref} r={r:g}"] if ref else [])]
@@ -214,7 +217,8 @@ def driving_table(study: Study, records: Sequence[dict], mode: str) -> str:
   return "\n".join(lines)
 
 
-def difference_table(study: Study, records: Sequence[dict], mode: str) -> str:
+def difference_table(study: Study, records: Sequence[dict], mode: str,
+                     differences: Optional[list["Difference"]] = None) -> str:
   rows = _by_row(records)
   ref = study.reference
   if not ref or ref not in rows:
@@ -222,7 +226,9 @@ def difference_table(study: Study, records: Sequence[dict], mode: str) -> str:
   lines = [f"| row minus {ref} | mask ratio | seeds (row / {ref}) | DS difference | 95 % CI | routes | "
            "paper's ΔDS (CARLA) |",
            "|---|---|---|---|---|---|---|"]
-  for spec, ratio, n_row, n_ref, ci in ds_differences(study, records, mode):
+  if differences is None:
+    differences = ds_differences(study, records, mode)
+  for spec, ratio, n_row, n_ref, ci in differences:
     paper = spec.paper_difference(study.row(ref), ratio) if mode in PAPER_READINGS else None
     lines.append(_difference_line(spec, ratio, n_row, n_ref, ci) + (" - |" if paper is None else f" {paper:+.2f} |"))
   return "\n".join(lines)
@@ -421,7 +427,8 @@ def plot_ds_vs_ratio(study: Study, records: Sequence[dict], mode: str, path: str
   return path
 
 
-def plot_differences(study: Study, records: Sequence[dict], mode: str, path: str) -> Optional[str]:
+def plot_differences(study: Study, records: Sequence[dict], mode: str, path: str,
+                     differences: Optional[list["Difference"]] = None) -> Optional[str]:
   """Each row's DS minus the reference row's per mask ratio, with its 95 % interval (`ds_differences`), and the
   paper's difference where it gives one (`Row.paper_difference`, under PAPER_READINGS): a forest plot, one line per
   row in study order. Hollow markers: rows with one seed (anecdotes). None without differences."""
@@ -430,7 +437,7 @@ def plot_differences(study: Study, records: Sequence[dict], mode: str, path: str
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 
-  found = ds_differences(study, records, mode)
+  found = ds_differences(study, records, mode) if differences is None else differences
   if not found:
     return None
   names = [spec.name for spec in study.rows if any(d[0].name == spec.name for d in found)]
@@ -540,20 +547,21 @@ def build_report(study: Study, records: Sequence[dict], figures_dir: Optional[st
   if figures_dir:
     os.makedirs(figures_dir, exist_ok=True)
   for mode in study.evaluation.damage:
+    differences = ds_differences(study, records, mode)  # one bootstrap for the tables and the figure
     lines += [f"## Damage `{mode}`", "", "### Beside the paper", "",
               "Mean DS over seeds, and the difference from the reference row with its 95 % interval (the tables "
               "below); in parentheses the paper's DS or difference (CARLA) where it gives one.", "",
-              summary_table(study, records, mode), "",
+              summary_table(study, records, mode, differences), "",
               "### Driving score", "", driving_table(study, records, mode), "",
-              "### Paired differences", "", difference_table(study, records, mode), ""]
+              "### Paired differences", "", difference_table(study, records, mode, differences), ""]
     kept = damage_tables(study, records, mode)
     if kept and records:
       lines += ["### What damage costs", "",
                 "Beside the paper: each row's DS at r minus its DS at 0, and that change minus "
                 f"{study.reference}'s, with 95 % intervals; in parentheses the paper's, where it gives both scores.",
                 "", change_summary_table(study, records, mode), "",
-                "At length: each row's DS at a mask ratio minus its DS at 0, paired over routes and seeds (the same trained "
-                f"model at both ratios), and the share of its score it keeps; below, that change minus "
+                "At length: each row's DS at a mask ratio minus its DS at 0, paired over routes and seeds (the same "
+                f"trained model at both ratios), and the share of its score it keeps; below, that change minus "
                 f"{study.reference}'s, where above 0 means the row loses less."
                 + (" Under a sensor drop, ratio 0 is the drop alone and r blanks the other sensor's patches."
                    if mode.endswith("_drop") else ""), "", kept, ""]
@@ -563,9 +571,10 @@ def build_report(study: Study, records: Sequence[dict], figures_dir: Optional[st
     if figures_dir and records:
       figures.append(plot_ds_vs_ratio(study, records, mode, os.path.join(figures_dir, f"ds_vs_ratio_{mode}.png")))
       lines += [f"![DS vs mask ratio, {mode}](figures/ds_vs_ratio_{mode}.png)", ""]
-      differences = plot_differences(study, records, mode, os.path.join(figures_dir, f"differences_{mode}.png"))
-      if differences:
-        figures.append(differences)
+      forest = plot_differences(study, records, mode, os.path.join(figures_dir, f"differences_{mode}.png"),
+                                differences)
+      if forest:
+        figures.append(forest)
         lines += [f"![differences from {study.reference}, {mode}](figures/differences_{mode}.png)", ""]
   if figures_dir:
     for stage in STAGES:
