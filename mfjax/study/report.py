@@ -282,35 +282,62 @@ def damage_change_matrix(records: Sequence[dict], mode: str, ratio: float) -> Op
   return at_ratio - at_zero
 
 
-def damage_tables(study: Study, records: Sequence[dict], mode: str) -> Optional[str]:
+def damage_changes(study: Study, records: Sequence[dict],
+                   mode: str) -> dict[tuple[str, float], tuple[int, stats.Interval]]:
+  """{(row, ratio): (its seeds, the interval of what damage costs it)} for every trained row and mask ratio above 0:
+  DS at r minus DS at 0, paired over routes and seeds (`damage_change_matrix`, `seeds_routes_mean_ci`)."""
+  ratios = [r for r in study.evaluation.mask_ratios if r > 0]
+  out = {}
+  for name, recs in _by_row(records).items():
+    if recs[0]["seed"] is None:
+      continue
+    for ratio in ratios:
+      change = damage_change_matrix(recs, mode, ratio)
+      if change is not None:
+        out[(name, ratio)] = (len(change), stats.seeds_routes_mean_ci(change, bounds=CHANGE_RANGE))
+  return out
+
+
+def change_differences(study: Study, records: Sequence[dict], mode: str) -> list[Difference]:
+  """Each trained row's damage change minus the reference row's, per mask ratio above 0 (routes paired, seeds drawn
+  per row), as `ds_differences` gives DS differences; [] when the reference row has no results."""
+  ratios = [r for r in study.evaluation.mask_ratios if r > 0]
+  rows = _by_row(records)
+  if not study.reference or study.reference not in rows:
+    return []
+  return _reference_differences(study, rows, lambda recs: [] if recs[0]["seed"] is None else ratios,
+                                lambda recs, ratio: damage_change_matrix(recs, mode, ratio), CHANGE_RANGE)
+
+
+def damage_tables(study: Study, records: Sequence[dict], mode: str,
+                  changes: Optional[dict] = None, differences: Optional[list[Difference]] = None) -> Optional[str]:
   """What damage costs each row (DS at r minus DS at 0, paired over routes and seeds; the share kept) and how that
-  change compares with the reference row's (paired over routes, seeds drawn per row); None without ratios > 0."""
+  change compares with the reference row's (paired over routes, seeds drawn per row); None without ratios > 0.
+
+  `changes` (`damage_changes`) and `differences` (`change_differences`) are computed here when not given."""
   ratios = [r for r in study.evaluation.mask_ratios if r > 0]
   rows = _by_row(records)
   if not ratios:
     return None
+  changes = damage_changes(study, records, mode) if changes is None else changes
   lines = ["| row | seeds | mask ratio | DS at 0 | DS at r | change (r minus 0) | 95 % CI | share kept |",
            "|---|---|---|---|---|---|---|---|"]
   for spec in study.rows:
     recs = rows.get(spec.name, [])
-    if not recs or recs[0]["seed"] is None:
-      continue
     for ratio in ratios:
-      change = damage_change_matrix(recs, mode, ratio)
-      if change is None:
+      if (spec.name, ratio) not in changes:
         continue
+      seeds, ci = changes[(spec.name, ratio)]
       zero, damaged = route_matrix(recs, mode, 0.0).mean(), route_matrix(recs, mode, ratio).mean()
-      ci = stats.seeds_routes_mean_ci(change, bounds=CHANGE_RANGE)
       kept = "-" if zero <= 0 else f"{100.0 * damaged / zero:.0f} %"
-      lines.append(f"| {spec.name} | {len(change)} | {ratio:g} | {zero:.1f} | {damaged:.1f} | {ci.mean:+.1f} | "
+      lines.append(f"| {spec.name} | {seeds} | {ratio:g} | {zero:.1f} | {damaged:.1f} | {ci.mean:+.1f} | "
                    f"[{ci.low:+.1f}, {ci.high:+.1f}] | {kept} |")
   ref = study.reference
   if ref in rows:
+    differences = change_differences(study, records, mode) if differences is None else differences
     lines += ["", f"| row's change minus {ref}'s | mask ratio | seeds (row / {ref}) | difference | 95 % CI | routes |",
               "|---|---|---|---|---|---|"]
-    lines += [_difference_line(*d) for d in _reference_differences(
-        study, rows, lambda recs: [] if recs[0]["seed"] is None else ratios,
-        lambda recs, ratio: damage_change_matrix(recs, mode, ratio), CHANGE_RANGE)]
+    lines += [_difference_line(*d) for d in differences]
   return "\n".join(lines)
 
 
@@ -320,35 +347,34 @@ def _paper_change(spec: Row, ratio: float) -> Optional[float]:
   return None if damaged is None or zero is None else damaged - zero
 
 
-def change_summary_table(study: Study, records: Sequence[dict], mode: str) -> Optional[str]:
+def change_summary_table(study: Study, records: Sequence[dict], mode: str, changes: Optional[dict] = None,
+                         differences: Optional[list[Difference]] = None) -> Optional[str]:
   """One line per trained row: per mask ratio above 0, what damage costs it (DS at r minus DS at 0, paired over
   routes and seeds) and that change minus the reference row's, each with its 95 % interval and the paper's
-  number in parentheses where it gives both scores (`damage_tables` has them at length). None without ratios > 0."""
+  number in parentheses where it gives both scores (`damage_tables` has them at length). None without ratios > 0.
+
+  `changes` (`damage_changes`) and `differences` (`change_differences`) are computed here when not given."""
   ratios = [r for r in study.evaluation.mask_ratios if r > 0]
   if not ratios:
     return None
   rows = _by_row(records)
   ref = study.reference if study.reference in rows else ""
-  relative = {}
-  if ref:
-    relative = {(spec.name, ratio): ci for spec, ratio, _, _, ci in _reference_differences(
-        study, rows, lambda recs: [] if recs[0]["seed"] is None else ratios,
-        lambda recs, ratio: damage_change_matrix(recs, mode, ratio), CHANGE_RANGE)}
+  changes = damage_changes(study, records, mode) if changes is None else changes
+  if differences is None:
+    differences = change_differences(study, records, mode)
+  relative = {(spec.name, ratio): ci for spec, ratio, _, _, ci in differences}
   reads_paper = mode in PAPER_READINGS
   columns = [c for r in ratios for c in [f"change r={r:g}"] + ([f"minus {ref}'s r={r:g}"] if ref else [])]
   lines = ["| row | seeds | " + " | ".join(columns) + " |", "|---|---|" + "---|" * len(columns)]
   for spec in study.rows:
     recs = rows.get(spec.name, [])
-    if not recs or recs[0]["seed"] is None:
-      continue
-    changes = [damage_change_matrix(recs, mode, r) for r in ratios]
-    if all(c is None for c in changes):
+    if not any((spec.name, r) in changes for r in ratios):
       continue
     cells = []
-    for ratio, change in zip(ratios, changes):
+    for ratio in ratios:
       paper = _paper_change(spec, ratio) if reads_paper else None
-      cells.append("-" if change is None else _interval_cell(stats.seeds_routes_mean_ci(change, bounds=CHANGE_RANGE),
-                                                             paper))
+      own = changes.get((spec.name, ratio))
+      cells.append("-" if own is None else _interval_cell(own[1], paper))
       if ref:
         theirs = _paper_change(study.row(ref), ratio) if reads_paper and spec.name != ref else None
         paper = None if paper is None or theirs is None else paper - theirs
@@ -554,12 +580,13 @@ def build_report(study: Study, records: Sequence[dict], figures_dir: Optional[st
               summary_table(study, records, mode, differences), "",
               "### Driving score", "", driving_table(study, records, mode), "",
               "### Paired differences", "", difference_table(study, records, mode, differences), ""]
-    kept = damage_tables(study, records, mode)
+    changes, change_diffs = damage_changes(study, records, mode), change_differences(study, records, mode)
+    kept = damage_tables(study, records, mode, changes, change_diffs)  # one bootstrap for both tables
     if kept and records:
       lines += ["### What damage costs", "",
                 "Beside the paper: each row's DS at r minus its DS at 0, and that change minus "
                 f"{study.reference}'s, with 95 % intervals; in parentheses the paper's, where it gives both scores.",
-                "", change_summary_table(study, records, mode), "",
+                "", change_summary_table(study, records, mode, changes, change_diffs), "",
                 "At length: each row's DS at a mask ratio minus its DS at 0, paired over routes and seeds (the same "
                 f"trained model at both ratios), and the share of its score it keeps; below, that change minus "
                 f"{study.reference}'s, where above 0 means the row loses less."
