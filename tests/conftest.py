@@ -131,20 +131,21 @@ def paper_config():
   return get_config("paper")
 
 
-# Files whose tests run the tiny preset's training programs (`run_training` keeps them per program config in a
-# process): one xdist work unit, so that those programs are traced, lowered and compiled once for all of them.
-SHARED_PROGRAM_FILES = ("tests/train/test_driving.py", "tests/experiments/test_closed_loop_cli.py",
-                        "tests/train/test_loop.py")
-
-
 def _work_unit(item) -> str:
-  """The xdist work unit (`--dist loadgroup`) of a test: 'tiny_training' for SHARED_PROGRAM_FILES, else its file."""
-  path = item.path.relative_to(item.config.rootpath).as_posix()
-  return "tiny_training" if path in SHARED_PROGRAM_FILES else path
+  """The xdist work unit (`--dist loadgroup`) of a test: the name of its `work_unit` mark, else its file.
+
+  Files whose tests run the same compiled programs in a process (the tiny preset's training programs, which
+  `run_training` keeps per program config) mark themselves `pytestmark = pytest.mark.work_unit("tiny_training")`:
+  one unit, on one worker, so that those programs are traced, lowered and compiled once for all of them.
+  """
+  marker = item.get_closest_marker("work_unit")
+  if marker is not None:
+    return marker.args[0]
+  return item.path.relative_to(item.config.rootpath).as_posix()
 
 
 def pytest_collection_modifyitems(config, items):
-  """Work units of whole files (or of SHARED_PROGRAM_FILES together), the costliest first.
+  """Work units of whole files (or of the files that share a `work_unit` mark), the costliest first.
 
   Each test gets the `xdist_group` mark of its unit (`_work_unit`), so `--dist loadgroup` (pyproject.toml) keeps a
   file's tests, its module fixtures and compiled functions on one worker. A unit's cost is the sum of its tests'

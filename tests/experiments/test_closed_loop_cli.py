@@ -5,6 +5,9 @@ import os
 
 import pytest
 
+# One xdist work unit with the other files that run the tiny preset's training programs (tests/conftest.py).
+pytestmark = pytest.mark.work_unit("tiny_training")
+
 
 @pytest.mark.slow(seconds=190)
 def test_tiny_end_to_end_writes_json_markdown_and_gif(tmp_path):

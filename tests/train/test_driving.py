@@ -4,7 +4,7 @@ The tests share the tiny preset's compiled programs (run_training keeps them
 per program config in a process), so they stay in one file, in this order: the
 entry-point test compiles both stages, the later ones reuse them. The file is
 one xdist work unit with the other files that run those programs
-(`SHARED_PROGRAM_FILES` in tests/conftest.py), so whichever of them runs first
+(their `work_unit` mark, tests/conftest.py), so whichever of them runs first
 compiles what they share.
 """
 
@@ -26,6 +26,9 @@ from mfjax.train.export import export_driving_model
 from mfjax.train.loop import _programs
 from mfjax.train.parallel import data_mesh
 from mfjax.train.rollout import make_rollout
+
+# One xdist work unit with the other files that run the tiny preset's training programs (tests/conftest.py).
+pytestmark = pytest.mark.work_unit("tiny_training")
 
 
 # Device 0's slice of a sharded loop state: one compiled program (indexing eagerly compiles one per leaf).

@@ -10,6 +10,9 @@ from mfjax.configs import get_config
 from mfjax.train import make_update_fn, parallel_update, read_metrics, run_training, synthetic_batch_fn
 from mfjax.train.parallel import data_mesh, replicate, shard_batch
 
+# One xdist work unit with the other files that run the tiny preset's training programs (tests/conftest.py).
+pytestmark = pytest.mark.work_unit("tiny_training")
+
 
 def _max_diff(a, b):
   return max(float(np.max(np.abs(np.asarray(x) - np.asarray(y)))) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
