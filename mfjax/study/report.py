@@ -282,8 +282,10 @@ def damage_change_matrix(records: Sequence[dict], mode: str, ratio: float) -> Op
   return at_ratio - at_zero
 
 
-def damage_changes(study: Study, records: Sequence[dict],
-                   mode: str) -> dict[tuple[str, float], tuple[int, stats.Interval]]:
+Changes = dict[tuple[str, float], tuple[int, stats.Interval]]  # (row, ratio) -> its seeds, the change's interval
+
+
+def damage_changes(study: Study, records: Sequence[dict], mode: str) -> Changes:
   """{(row, ratio): (its seeds, the interval of what damage costs it)} for every trained row and mask ratio above 0:
   DS at r minus DS at 0, paired over routes and seeds (`damage_change_matrix`, `seeds_routes_mean_ci`)."""
   ratios = [r for r in study.evaluation.mask_ratios if r > 0]
@@ -310,7 +312,7 @@ def change_differences(study: Study, records: Sequence[dict], mode: str) -> list
 
 
 def damage_tables(study: Study, records: Sequence[dict], mode: str,
-                  changes: Optional[dict] = None, differences: Optional[list[Difference]] = None) -> Optional[str]:
+                  changes: Optional[Changes] = None, differences: Optional[list[Difference]] = None) -> Optional[str]:
   """What damage costs each row (DS at r minus DS at 0, paired over routes and seeds; the share kept) and how that
   change compares with the reference row's (paired over routes, seeds drawn per row); None without ratios > 0.
 
@@ -319,7 +321,8 @@ def damage_tables(study: Study, records: Sequence[dict], mode: str,
   rows = _by_row(records)
   if not ratios:
     return None
-  changes = damage_changes(study, records, mode) if changes is None else changes
+  if changes is None:
+    changes = damage_changes(study, records, mode)
   lines = ["| row | seeds | mask ratio | DS at 0 | DS at r | change (r minus 0) | 95 % CI | share kept |",
            "|---|---|---|---|---|---|---|---|"]
   for spec in study.rows:
@@ -334,7 +337,8 @@ def damage_tables(study: Study, records: Sequence[dict], mode: str,
                    f"[{ci.low:+.1f}, {ci.high:+.1f}] | {kept} |")
   ref = study.reference
   if ref in rows:
-    differences = change_differences(study, records, mode) if differences is None else differences
+    if differences is None:
+      differences = change_differences(study, records, mode)
     lines += ["", f"| row's change minus {ref}'s | mask ratio | seeds (row / {ref}) | difference | 95 % CI | routes |",
               "|---|---|---|---|---|---|"]
     lines += [_difference_line(*d) for d in differences]
@@ -347,7 +351,7 @@ def _paper_change(spec: Row, ratio: float) -> Optional[float]:
   return None if damaged is None or zero is None else damaged - zero
 
 
-def change_summary_table(study: Study, records: Sequence[dict], mode: str, changes: Optional[dict] = None,
+def change_summary_table(study: Study, records: Sequence[dict], mode: str, changes: Optional[Changes] = None,
                          differences: Optional[list[Difference]] = None) -> Optional[str]:
   """One line per trained row: per mask ratio above 0, what damage costs it (DS at r minus DS at 0, paired over
   routes and seeds) and that change minus the reference row's, each with its 95 % interval and the paper's
@@ -359,7 +363,8 @@ def change_summary_table(study: Study, records: Sequence[dict], mode: str, chang
     return None
   rows = _by_row(records)
   ref = study.reference if study.reference in rows else ""
-  changes = damage_changes(study, records, mode) if changes is None else changes
+  if changes is None:
+    changes = damage_changes(study, records, mode)
   if differences is None:
     differences = change_differences(study, records, mode)
   relative = {(spec.name, ratio): ci for spec, ratio, _, _, ci in differences}
