@@ -53,7 +53,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from mfjax.configs import Config, config_differences, config_from_dict, upgrade_config_dict
+from mfjax.configs import Config, config_differences, config_from_dict, initialiser_config, upgrade_config_dict
 from mfjax.exceptions import CheckpointMismatchError
 from mfjax.integrity import CHECKSUMS, read_checksums, verify_checksums
 
@@ -63,15 +63,22 @@ MODEL_FILES = ("config.json", "params.msgpack", "meta.json")  # an exported mode
 EMBEDDED_MODEL = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "cpu_imitation")
 
 
-@functools.lru_cache(maxsize=8)
 def param_shapes(config: Config, driving: bool = False) -> Any:
   """The ShapeDtypeStruct tree of the network's params (`jax.eval_shape` of its init; nothing is computed).
+
+  Traced once per network in a process: configs that differ only in what the
+  network does not read (`initialiser_config`) share one trace.
 
   driving=False: the tree a training run holds (with the MAE decoder and
   reconstruction heads, as `mfjax.train.state.init_train_state` initialises
   it); driving=True: the params the driving forward pass reads (mask ratio
   0, no reconstruction), which an exported model holds.
   """
+  return _param_shapes(initialiser_config(config), driving)
+
+
+@functools.lru_cache(maxsize=8)
+def _param_shapes(config: Config, driving: bool) -> Any:
   from mfjax.models import build_model
   from mfjax.synthetic import random_batch
 

@@ -13,6 +13,7 @@ from mfjax.configs.base import (
     config_differences,
     config_from_dict,
     config_to_dict,
+    initialiser_config,
     upgrade_config_dict,
 )
 from mfjax.configs.controller import ControllerConfig

@@ -491,6 +491,18 @@ class Config:
     return self
 
 
+def initialiser_config(config: Config) -> Config:
+  """`config` with the train, loss and rollout sections at their defaults.
+
+  The network reads none of them (only camera, lidar and model decide the
+  parameter tree and its initial values; optimizer decides the optimizer
+  state), so configs that differ only there share one initialiser
+  (`mfjax.train.state.config_initialiser`) and one parameter-shape trace
+  (`mfjax.checkpoints.param_shapes`).
+  """
+  return dataclasses.replace(config, train=TrainConfig(), loss=LossConfig(), rollout=RolloutConfig())
+
+
 def config_to_dict(config: Config) -> dict:
   """A JSON-ready dict of every config field (tuples become lists); `config_from_dict` inverts it."""
   return json.loads(json.dumps(dataclasses.asdict(config)))

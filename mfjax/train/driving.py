@@ -59,7 +59,7 @@ from mfjax.train.frame_store import compact_frames, expand_frames
 from mfjax.train.parallel import DATA_AXIS
 from mfjax.train.replay import replay_init
 from mfjax.train.rollout import LoopState, make_collect, make_sample
-from mfjax.train.state import TrainState
+from mfjax.train.state import TrainState, program_config
 
 
 def _split_devices(num: int, devices: int, what: str) -> int:
@@ -69,6 +69,24 @@ def _split_devices(num: int, devices: int, what: str) -> int:
 
 
 ROTATION_SALT = 0x4C52  # folded into the episode key to draw the frame's LiDAR rotation
+
+
+# The jitted per-device inits of this process by `DrivingWorld.init_key`, oldest first (at most _MAX_INITS).
+_INITS: dict[tuple, Callable] = {}
+_MAX_INITS = 8
+
+
+def _shared_init(world: "DrivingWorld", devices: int) -> Callable:
+  """keys [devices] -> (env states, replay rings, behaviour states) of `world`, shared by the worlds of its key."""
+  key = world.init_key(devices)
+  if key not in _INITS:
+    # Strong dtypes throughout: a weak-typed leaf (a Python-scalar fill in the world's reset) would come back
+    # strongly typed from the first iteration and make the second one compile again.
+    strong = lambda tree: jax.tree.map(lambda x: jax.lax.convert_element_type(x, x.dtype), tree)  # noqa: E731
+    if len(_INITS) >= _MAX_INITS:
+      del _INITS[next(iter(_INITS))]
+    _INITS[key] = jax.jit(jax.vmap(lambda k: strong(world._init_device(k, devices))))
+  return _INITS[key]
 
 
 class DrivingWorld:
@@ -148,20 +166,26 @@ class DrivingWorld:
     buffer = replay_init(example, capacity)
     return env_state, buffer, self.behaviour.init(key_beta, num)
 
+  def init_key(self, devices: int) -> tuple:
+    """What the per-device init reads: the program config, the behaviour's DAgger beta, the device count.
+
+    The env's reset, the replay ring (sized by the frames' shapes and dtypes, not their values) and the
+    behaviour's fresh state (drivers drawn with beta, the controller's) depend on nothing else: the
+    stage's LiDAR rotation and action noise change frame values and actions, never the init.
+    """
+    return program_config(self.config), self.dagger_beta, devices
+
   def init_loop(self, train_state: TrainState, mesh: Mesh, seed: int) -> LoopState:
     """Fresh envs, buffers and policies on every device of `mesh`, plus the replicated train state.
 
-    The per-device init is traced and compiled once per device count and world: later runs that keep this
-    world (`run_training` does, per program config) only run it.
+    The per-device init is traced and compiled once per `init_key` in a process: every world of an equal
+    key (a run's pretraining and imitation worlds, a later run's, a dataset recorder's) only runs it.
     """
     devices = mesh.devices.size
     keys = jax.random.split(jax.random.fold_in(jax.random.key(seed), 1), devices)
     init = self._init_programs.get(devices)
     if init is None:
-      # Strong dtypes throughout: a weak-typed leaf (a Python-scalar fill in the world's reset) would come back
-      # strongly typed from the first iteration and make the second one compile again.
-      strong = lambda tree: jax.tree.map(lambda x: jax.lax.convert_element_type(x, x.dtype), tree)  # noqa: E731
-      init = self._init_programs[devices] = jax.jit(jax.vmap(lambda k: strong(self._init_device(k, devices))))
+      init = self._init_programs[devices] = _shared_init(self, devices)
     env_state, buffer, policy = init(keys)
     loop = LoopState(train=train_state, env_state=env_state, buffer=buffer, policy_state=policy,
                      rng=jax.random.key_data(jax.random.fold_in(jax.random.key(seed), 2)))

@@ -10,7 +10,7 @@ import flax.struct
 import jax
 import optax
 
-from mfjax.configs import Config, LossConfig, RolloutConfig, TrainConfig
+from mfjax.configs import Config, initialiser_config
 from mfjax.models import MaskFuser, build_model
 from mfjax.train.optimizer import decay_step, make_optimizer, set_decay_step
 from mfjax.types import SensorInput
@@ -73,16 +73,6 @@ def program_config(config: Config) -> Config:
   """
   return dataclasses.replace(config, **{section: dataclasses.replace(getattr(config, section), **fields)
                                         for section, fields in PROGRAM_FREE_FIELDS.items()})
-
-
-def initialiser_config(config: Config) -> Config:
-  """`config` with the train, loss and rollout sections at their defaults.
-
-  The network reads none of them (only camera, lidar and model decide the
-  parameter tree and its initial values; optimizer decides the optimizer
-  state), so configs that differ only there share one initialiser.
-  """
-  return dataclasses.replace(config, train=TrainConfig(), loss=LossConfig(), rollout=RolloutConfig())
 
 
 @functools.lru_cache(maxsize=8)

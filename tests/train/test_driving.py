@@ -97,6 +97,11 @@ def test_in_loop_run_killed_and_resumed_ends_where_an_uninterrupted_one_does(tmp
   programs = _programs(program_config(config), "imitation", data_mesh(1), "shard_map")
   assert programs.loop.cache_sizes() == {"collect": 1, "sample": 1, "step": 1}
   assert programs.world.init_cache_sizes() == {1: 1}  # the envs' and ring's init: traced once for all the runs
+  # Another world of the same init key (a dataset recorder's: no stage, no LiDAR rotation) runs that same program.
+  recorder = DrivingWorld(config)
+  assert recorder.init_key(1) == programs.world.init_key(1)
+  recorder.init_loop(None, data_mesh(1), seed=0)
+  assert recorder._init_programs[1] is programs.world._init_programs[1] and recorder.init_cache_sizes() == {1: 1}
   assert int(resumed.step) == int(full.step) == 4
   assert _max_diff(resumed.params, full.params) == 0.0
   full_rows = read_metrics(str(tmp_path / "full" / "metrics.jsonl"))

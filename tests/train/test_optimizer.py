@@ -8,9 +8,8 @@ import numpy as np
 import optax
 import pytest
 
-from mfjax.configs import OptimizerConfig, get_config
+from mfjax.configs import OptimizerConfig, get_config, initialiser_config
 from mfjax.train import decay_step, learning_rate_schedule, make_optimizer, program_config, set_decay_step
-from mfjax.train.state import initialiser_config
 
 
 def _params():
