@@ -166,7 +166,8 @@ def pytest_collection_modifyitems(config, items):
 
 
 # Where a test's time goes: with MFJAX_TEST_COMPILE_REPORT=FILE, each test appends one JSON line to FILE with its
-# wall time and JAX's own measurements while it ran (tracing, lowering to StableHLO, XLA compiles and their count,
+# wall time, the CPU seconds of its worker and of the subprocesses it waited for (`cpu_s`: all threads, so up to
+# the cores times the wall time), and JAX's own measurements while it ran (tracing, lowering to StableHLO, XLA compiles and their count,
 # persistent-cache hits, and the name and seconds of each compile of 0.5 s or more, from JAX's dispatch log).
 # `python -m experiments.suite_report FILE` sums them up.
 _COMPILE_REPORT = os.environ.get("MFJAX_TEST_COMPILE_REPORT")
@@ -205,6 +206,10 @@ if _COMPILE_REPORT:
   _dispatch_log.propagate = False
   _dispatch_log.addHandler(_CompileLog())
 
+  def _cpu_seconds() -> float:
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
   jax.monitoring.register_event_duration_secs_listener(_on_duration)
   jax.monitoring.register_event_listener(_on_event)
 
@@ -212,11 +217,11 @@ if _COMPILE_REPORT:
   def pytest_runtest_protocol(item, nextitem):
     _totals.clear()
     _programs.clear()
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), _cpu_seconds()
     try:
       return (yield)
     finally:
-      row = {"test": item.nodeid, "wall_s": round(time.perf_counter() - start, 2),
+      row = {"test": item.nodeid, "wall_s": round(time.perf_counter() - start, 2), "cpu_s": round(_cpu_seconds() - cpu, 2),
              "worker": os.environ.get("PYTEST_XDIST_WORKER", "main")}
       row.update({k: round(v, 2) if isinstance(v, float) else v for k, v in _totals.items()})
       row["programs"] = list(_programs)
