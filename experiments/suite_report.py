@@ -9,8 +9,8 @@ time and what JAX measured while it ran (`trace_s`: Python tracing to jaxprs,
 `cache_hits`: programs read back from the persistent cache, `programs`: the
 name and seconds of each XLA compile of 0.5 s or more) and `cpu_s`, the CPU
 seconds of the worker's threads and of the subprocesses it waited for. This prints the
-slowest tests with those columns, the totals over the suite (what share of
-the tests' time is compiling, what share is running), and with `--programs N`
+slowest tests with those columns, the totals over the suite (each worker's
+share, what share of the tests' time is compiling, what share is running), and with `--programs N`
 the N program names whose compiles cost the most in all, with the test files
 that compiled them. Subprocess tests show their wall time only (their
 compiles happen in another process).
@@ -49,6 +49,11 @@ def format_report(rows: list[dict], top: int) -> str:
   wall = totals["wall_s"]
   lines.append("")
   lines.append(f"{len(rows)} tests, {wall:.0f} s of test time summed over workers")
+  per_worker: dict = {}
+  for r in rows:
+    per_worker[r.get("worker", "main")] = per_worker.get(r.get("worker", "main"), 0.0) + r["wall_s"]
+  if len(per_worker) > 1:  # how evenly the schedule split the work
+    lines.append("  per worker: " + ", ".join(f"{w} {s:.0f} s" for w, s in sorted(per_worker.items())))
   for c in ("trace_s", "lower_s", "compile_s"):
     lines.append(f"  {c}: {totals[c]:.0f} s ({100 * totals[c] / max(wall, 1e-9):.0f} %)")
   if totals["cpu_s"]:  # reports written before the column have none

@@ -131,12 +131,13 @@ def test_the_compile_report_sums_its_rows_and_refuses_a_broken_line(tmp_path):
   from experiments.suite_report import format_programs, format_report, read_report
 
   path = tmp_path / "report.jsonl"
-  path.write_text('{"test": "a", "wall_s": 10.0, "compile_s": 6.0, "compiles": 2}\n'
-                  '{"test": "b", "wall_s": 30.0, "cpu_s": 50.0, "trace_s": 1.5, "compile_s": 14.0, "compiles": 3, "cache_hits": 1}\n'
-                  '{"test": "a", "wall_s": 10.0, "compile_s": 6.0, "compiles": 2}\n')  # a test listed twice counts once
+  path.write_text('{"test": "a", "wall_s": 10.0, "compile_s": 6.0, "compiles": 2, "worker": "gw1"}\n'
+                  '{"test": "b", "wall_s": 30.0, "cpu_s": 50.0, "worker": "gw0", "trace_s": 1.5, "compile_s": 14.0, "compiles": 3, "cache_hits": 1}\n'
+                  '{"test": "a", "wall_s": 10.0, "compile_s": 6.0, "compiles": 2, "worker": "gw1"}\n')  # listed twice: once
   text = format_report(read_report(str(path)), top=1)
-  assert text.splitlines()[1].endswith("  b") and len(text.splitlines()) == 2 + 1 + 6
-  assert "2 tests, 40 s" in text and "compile_s: 20 s (50 %)" in text and "CPU: 50 s (1.25 cores" in text and "compiles: 5, persistent-cache hits: 1" in text
+  assert text.splitlines()[1].endswith("  b") and len(text.splitlines()) == 2 + 1 + 7
+  assert "2 tests, 40 s" in text and "per worker: gw0 30 s, gw1 10 s" in text and "compile_s: 20 s (50 %)" in text
+  assert "CPU: 50 s (1.25 cores" in text and "compiles: 5, persistent-cache hits: 1" in text
   rows = [{"test": "t/x.py::a", "wall_s": 9.0, "programs": [["jit(step)", 4.0], ["jit(run)", 1.0]]},
           {"test": "t/y.py::b", "wall_s": 9.0, "programs": [["jit(step)", 2.5]]}, {"test": "t/y.py::c", "wall_s": 1.0}]
   assert format_programs(rows, top=1).splitlines()[1:] == ["      6.5        2  jit(step)  (t/x.py: 1, t/y.py: 1)"]
