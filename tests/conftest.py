@@ -167,8 +167,9 @@ def pytest_collection_modifyitems(config, items):
 
 # Where a test's time goes: with MFJAX_TEST_COMPILE_REPORT=FILE, each test appends one JSON line to FILE with its
 # wall time, the CPU seconds of its worker and of the subprocesses it waited for (`cpu_s`: all threads, so up to
-# the cores times the wall time), and JAX's own measurements while it ran (tracing, lowering to StableHLO, XLA compiles and their count,
-# persistent-cache hits, and the name and seconds of each compile of 0.5 s or more, from JAX's dispatch log).
+# the cores times the wall time), and JAX's own measurements while it ran (tracing, lowering to StableHLO, XLA
+# compiles and their count, persistent-cache hits, and the name and seconds of each compile of 0.5 s or more, from
+# JAX's dispatch log).
 # `python -m experiments.suite_report FILE` sums them up.
 _COMPILE_REPORT = os.environ.get("MFJAX_TEST_COMPILE_REPORT")
 _EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace_s", "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
@@ -221,8 +222,8 @@ if _COMPILE_REPORT:
     try:
       return (yield)
     finally:
-      row = {"test": item.nodeid, "wall_s": round(time.perf_counter() - start, 2), "cpu_s": round(_cpu_seconds() - cpu, 2),
-             "worker": os.environ.get("PYTEST_XDIST_WORKER", "main")}
+      row = {"test": item.nodeid, "wall_s": round(time.perf_counter() - start, 2),
+             "cpu_s": round(_cpu_seconds() - cpu, 2), "worker": os.environ.get("PYTEST_XDIST_WORKER", "main")}
       row.update({k: round(v, 2) if isinstance(v, float) else v for k, v in _totals.items()})
       row["programs"] = list(_programs)
       with open(_COMPILE_REPORT, "a") as f:

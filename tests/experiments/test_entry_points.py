@@ -132,7 +132,8 @@ def test_the_compile_report_sums_its_rows_and_refuses_a_broken_line(tmp_path):
 
   path = tmp_path / "report.jsonl"
   path.write_text('{"test": "a", "wall_s": 10.0, "compile_s": 6.0, "compiles": 2, "worker": "gw1"}\n'
-                  '{"test": "b", "wall_s": 30.0, "cpu_s": 50.0, "worker": "gw0", "trace_s": 1.5, "compile_s": 14.0, "compiles": 3, "cache_hits": 1}\n'
+                  '{"test": "b", "wall_s": 30.0, "cpu_s": 50.0, "worker": "gw0", "trace_s": 1.5, "compile_s": 14.0, '
+                  '"compiles": 3, "cache_hits": 1}\n'
                   '{"test": "a", "wall_s": 10.0, "compile_s": 6.0, "compiles": 2, "worker": "gw1"}\n')  # listed twice: once
   text = format_report(read_report(str(path)), top=1)
   assert text.splitlines()[1].endswith("  b") and len(text.splitlines()) == 2 + 1 + 7
