@@ -6,6 +6,7 @@
     python -m experiments.bench_model --variants maskfuser transfuser --configs cpu
     python -m experiments.bench_model --variants --configs paper --variant_batches 1
     python -m experiments.bench_model --configs cpu --set model.dtype=bfloat16
+    python -m experiments.bench_model --variants --configs cpu,paper --json results/complexity   # commit these
 
 With --variants (none named = all), one table instead, per preset and
 variant: parameters of the driving path and in total (with the MAE decoder;
@@ -13,6 +14,9 @@ variant: parameters of the driving path and in total (with the MAE decoder;
 for the driving forward pass (mask ratio 0, every head, at batch 1), and its
 latency (median of --repeats calls) at batch 1 and 16. The weights are random
 (drawn on the host from the parameter shapes), which does not change the work.
+With --json DIR it also writes DIR/<preset>.json per preset once that
+preset's table is done (`mfjax.study.complexity`, schema and machine with
+it): the complexity record a study's report sets beside its driving scores.
 
 For each preset it times, after a warm-up compile, the driving forward pass
 (mask_ratio 0), the imitation gradient (all losses, no masking) and the
@@ -93,6 +97,22 @@ def bench_variants(preset: str, variants, repeats: int, batches=(1, 16), overrid
   return rows
 
 
+def write_complexity(directory: str, preset: str, rows: list[dict], batches, repeats: int, peak: float) -> str:
+  """DIR/<preset>.json: the complexity record of `bench_variants`' rows (replaced whole, never half-written)."""
+  import os
+
+  from mfjax.integrity import write_json_atomic
+  from mfjax.study.cell import provenance
+  from mfjax.study.complexity import complexity_record, read_complexity
+
+  os.makedirs(directory, exist_ok=True)
+  path = os.path.join(directory, f"{preset}.json")
+  write_json_atomic(path, complexity_record(preset, rows, batches, repeats, peak, provenance()))
+  read_complexity(path)  # what a report will read
+  print(f"wrote {path}")
+  return path
+
+
 def _variant_header(batches) -> str:
   return (f"{'preset':6} {'variant':20} {'paper table':15} {'driving M':>9} {'total M':>8} {'GFLOP/frame':>11} "
           + " ".join(f"{f'ms b={b}':>10}" for b in batches))
@@ -112,7 +132,11 @@ def main() -> None:
   parser.add_argument("--batch", type=int, default=0, help="batch size (default: 16 for cpu/tiny, 1 for paper)")
   parser.add_argument("--repeats", type=int, default=5, help="timed calls per case (median reported)")
   parser.add_argument("--variant_batches", default="1,16", help="--variants: the batch sizes timed (default 1,16)")
+  parser.add_argument("--json", default=None, metavar="DIR",
+                      help="--variants: write DIR/<preset>.json, the complexity record study reports read")
   args = parser.parse_args()
+  if args.json and (args.variants is None or args.set):
+    parser.error("--json goes with --variants and no --set (a record is of a preset as it is)")
   if args.variants is not None:
     from mfjax.configs import VARIANTS
 
@@ -125,7 +149,9 @@ def main() -> None:
     batches = tuple(int(b) for b in args.variant_batches.split(","))
     print(_variant_header(batches))
     for name in args.configs.split(","):
-      bench_variants(name, args.variants or None, args.repeats, batches, overrides=args.set)
+      rows = bench_variants(name, args.variants or None, args.repeats, batches, overrides=args.set)
+      if args.json:
+        write_complexity(args.json, name, rows, batches, args.repeats, peak)
     return
   peak = benchmarking.matmul_peak_flops()
   print(f"devices: {jax.devices()}  fp32 matmul peak (2048^2, median): {peak / 1e9:.1f} GFLOP/s")

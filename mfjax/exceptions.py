@@ -13,6 +13,7 @@ with an `exit_code` attribute ends a command with that code.
   DatasetError              a dataset shard that cannot be trained on
   SuiteError                a route suite that cannot be resolved on a world
   CellRecordError           a study cell's result file that exists but cannot be used
+  ComplexityRecordError     a committed complexity record that cannot be used
   RunLockedError            a run directory held by another live process
   NonFiniteError            training produced a NaN or inf (exit 3)
   TrainingInterrupted       a run stopped on a signal after its final checkpoint (exit 130 / 143)
@@ -55,6 +56,10 @@ class StudyError(ConfigError):
 
 class CellRecordError(ValueError):
   """A study cell's result file exists but cannot be used; the message names it."""
+
+
+class ComplexityRecordError(ValueError):
+  """A committed complexity record (`results/complexity/<preset>.json`) cannot be used; the message names it."""
 
 
 class SuiteError(ValueError):

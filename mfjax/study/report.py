@@ -28,6 +28,11 @@ What it shows, per damage mode of the study:
   one line per row beside the paper's (`change_summary_table`), then at
   length.
 - The **open-loop proxy** per row and ratio (mean +- std over seeds).
+- **Complexity** (where `results/complexity/<preset>.json` is committed and
+  the rows span two networks or more): each row's undamaged DS beside its
+  driving network's parameters, GFLOP per frame and latency, at the study's
+  preset and the paper's (`mfjax.study.complexity`), drawn as the paper's
+  Fig. "pvp".
 - Figures: DS against the mask ratio with the 95 % intervals as error bars;
   every row's difference from the reference row with its interval and the
   paper's difference beside it (a forest plot); the training losses of
@@ -558,8 +563,19 @@ def plot_training(study: Study, records: Sequence[dict], stage: str, path: str) 
   return path
 
 
-def build_report(study: Study, records: Sequence[dict], figures_dir: Optional[str] = None) -> dict:
-  """{'markdown': the report, 'figures': PNG paths} (figures only when `figures_dir` is given)."""
+def complexity_mode(study: Study) -> Optional[str]:
+  """The damage mode whose ratio 0 is the undamaged drive (the first that is not a sensor drop), or None."""
+  return next((m for m in study.evaluation.damage if not m.endswith("_drop")), None)
+
+
+def build_report(study: Study, records: Sequence[dict], figures_dir: Optional[str] = None,
+                 complexity: Optional[dict[str, dict]] = None) -> dict:
+  """{'markdown': the report, 'figures': PNG paths} (figures only when `figures_dir` is given).
+
+  `complexity` ({preset: record}, `complexity.load_complexity`) adds the rows' sizes and speed beside their
+  undamaged DS, where it holds the study's preset and the rows span two networks or more."""
+  from mfjax.study.complexity import complexity_table, plot_complexity
+
   rows = _by_row(records)
   done = sum(len(v) for v in rows.values())
   lines = [f"# Study `{study.name}`", "", study.description.strip(), "",
@@ -608,6 +624,17 @@ def build_report(study: Study, records: Sequence[dict], figures_dir: Optional[st
       if forest:
         figures.append(forest)
         lines += [f"![differences from {study.reference}, {mode}](figures/differences_{mode}.png)", ""]
+  mode = complexity_mode(study)
+  table = complexity_table(study, records, complexity or {}, mode) if mode else None
+  if table:
+    lines += ['## Complexity (the paper\'s Fig. "pvp")', "",
+              f"Each row's driving score at ratio 0 under `{mode}` damage, beside the size and speed of its driving "
+              "network: the forward pass with every head, random weights (`python -m experiments.bench_model "
+              "--variants --json results/complexity`).", "", table, ""]
+    if figures_dir:
+      figures.append(plot_complexity(study, records, complexity, mode,
+                                     os.path.join(figures_dir, f"complexity_{mode}.png")))
+      lines += [f"![DS against complexity, {mode}](figures/complexity_{mode}.png)", ""]
   if figures_dir:
     for stage in STAGES:
       fig = plot_training(study, records, stage, os.path.join(figures_dir, f"training_{stage}.png"))
@@ -624,14 +651,19 @@ def build_report(study: Study, records: Sequence[dict], figures_dir: Optional[st
 
 
 # A table of a study's report in another document (the README): the line before it names the study and damage
-# mode, and 'cost' for what damage costs (`change_summary_table`) instead of the table beside the paper.
-TABLE_MARKER = re.compile(r"<!-- (\w+) (\w+)( cost)? -->")
+# mode, and 'cost' for what damage costs (`change_summary_table`) or 'complexity' for the rows' sizes and speed
+# (`complexity.complexity_table`) instead of the table beside the paper.
+TABLE_MARKER = re.compile(r"<!-- (\w+) (\w+)( cost| complexity)? -->")
 
 
 def refresh_tables(text: str, results_root: str = "results", only: Optional[str] = None) -> str:
   """`text` with the table after each TABLE_MARKER line rebuilt from the committed records (every study's, or
-  study `only`'s): `summary_table`, or `change_summary_table` after a 'cost' marker."""
+  study `only`'s): `summary_table`, `change_summary_table` after a 'cost' marker, `complexity_table` (with the
+  committed complexity records, and its notes) after a 'complexity' marker."""
+  from mfjax.study.complexity import complexity_table, load_complexity
+
   lines, out, i = text.split("\n"), [], 0
+  complexity = None
   while i < len(lines):
     out.append(lines[i])
     marker = TABLE_MARKER.fullmatch(lines[i])
@@ -639,10 +671,20 @@ def refresh_tables(text: str, results_root: str = "results", only: Optional[str]
     if marker is None or (only is not None and marker.group(1) != only):
       continue
     study = load_study(marker.group(1))
-    table_of = change_summary_table if marker.group(3) else summary_table
-    out.extend((table_of(study, load_records(study, results_root), marker.group(2)) or "").split("\n"))
+    records = load_records(study, results_root)
+    if marker.group(3) == " complexity":
+      complexity = load_complexity(results_root) if complexity is None else complexity
+      table = complexity_table(study, records, complexity, marker.group(2))
+    else:
+      table_of = change_summary_table if marker.group(3) else summary_table
+      table = table_of(study, records, marker.group(2))
+    out.extend((table or "").split("\n"))
     while i < len(lines) and lines[i].startswith("|"):  # the table as it was
       i += 1
+    if marker.group(3) == " complexity":  # ... and its notes: the lines up to the next blank one
+      i += 1 if i < len(lines) and lines[i] == "" else 0
+      while i < len(lines) and lines[i]:
+        i += 1
   return "\n".join(out)
 
 
@@ -652,7 +694,9 @@ def write_report(study: Study, results_root: str = "results") -> dict:
   out_dir = os.path.join(results_root, study.name)
   figures_dir = os.path.join(out_dir, "figures")
   os.makedirs(figures_dir, exist_ok=True)
-  report = build_report(study, records, figures_dir)
+  from mfjax.study.complexity import load_complexity
+
+  report = build_report(study, records, figures_dir, load_complexity(results_root))
   tmp = os.path.join(out_dir, ".REPORT.md.partial")
   with open(tmp, "w") as f:
     f.write(report["markdown"])

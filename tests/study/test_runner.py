@@ -476,3 +476,103 @@ def test_dry_run_names_what_the_store_holds(tmp_path, capsys):
 def _fake_run(run_dir, step):
   os.makedirs(os.path.join(run_dir, "checkpoints", str(step)))
   return run_dir
+
+
+def _complexity(preset, sizes, batches=(1, 16)):
+  """A complexity record of `sizes` {variant: (driving M, GFLOP per frame, ms at the first batch)}."""
+  from mfjax.study.complexity import complexity_record
+
+  rows = [dict(variant=v, tables="I", driving_params=int(m * 1e6), total_params=int(m * 2e6), gflop_per_frame=g,
+               **{f"ms_b{b}": ms * b for b in batches}) for v, (m, g, ms) in sizes.items()]
+  return complexity_record(preset, rows, batches, 3, 250e9, {"machine": {"cpu": "a cpu", "device": "cpu"},
+                                                             "git_commit": "0123456789abcdef"})
+
+
+def test_the_complexity_table_sets_each_rows_network_beside_its_undamaged_score(tmp_path):
+  from mfjax.study.complexity import complexity_table
+
+  study = _study()
+  records = _run_all(study, tmp_path, Fakes())
+  complexity = {"tiny": _complexity("tiny", {"maskfuser": (0.52, 0.219, 12.1), "transfuser": (0.73, 0.145, 10.6)}),
+                "paper": _complexity("paper", {"maskfuser": (58.03, 502.4, 11438.0)}, batches=(1,))}
+  report = build_report(study, records, str(tmp_path / "figures"), complexity)
+  text = report["markdown"]
+  per_route = lambda a: np.array([np.mean([_ds(a, 0.0, i, k) for k in range(2)]) for i in range(ROUTES)])  # noqa: E731
+  ci = stats.seeds_routes_mean_ci(np.stack([per_route("maskfuser")] * 2), bounds=(0.0, 100.0))
+  assert "## Complexity" in text
+  assert (f"| maskfuser | maskfuser | 2 | {per_route('maskfuser').mean():.1f} | [{ci.low:.1f}, {ci.high:.1f}] | "
+          "0.52 | 0.219 | 12.1 | 193.6 | 58.03 | 502.4 | 11438 |") in text
+  assert "| transfuser | transfuser | 2 |" in text and text.rstrip().count("| expert | expert") == 0
+  transfuser = text.split("| transfuser | transfuser | 2 |")[1].split("\n")[0]
+  assert transfuser.endswith("| 0.73 | 0.145 | 10.6 | 169.6 | - | - | - |")
+  assert "fp32 matmul peak 250.0 GFLOP/s" in text and "commit 0123456789" in text
+  assert any(p.endswith("complexity_patch.png") and os.path.getsize(p) > 10_000 for p in report["figures"])
+  # without the study's preset's record, or with one network among its rows: no section
+  assert "## Complexity" not in build_report(study, records, None, {"paper": complexity["paper"]})["markdown"]
+  one_network = _study(rows=[{"name": "expert", "variant": "expert"}, {"name": "maskfuser"},
+                             {"name": "ratio90", "pretrain_set": ["train.pretrain_mask_ratio=0.9"]}])
+  assert complexity_table(one_network, records, complexity, "patch") is None
+  # a row trained with model.* overrides is not its variant's network: left out, and named
+  changed = _study(rows=[{"name": "expert", "variant": "expert"}, {"name": "maskfuser"},
+                         {"name": "transfuser", "variant": "transfuser", "pretrain": False, "set": ["model.mbt_dim=32"]}])
+  table = complexity_table(changed, records, complexity, "patch")
+  assert table is None  # one network left: maskfuser's
+  wider = _study(rows=[{"name": "expert", "variant": "expert"}, {"name": "maskfuser"},
+                       {"name": "transfuser", "variant": "transfuser", "pretrain": False},
+                       {"name": "other", "variant": "transfuser", "pretrain": False, "imitation_set": ["model.mbt_dim=32"]}])
+  table = complexity_table(wider, records, complexity, "patch")
+  assert "| other |" not in table and "Left out (their networks are not their variants'; `model.*` overrides): other." \
+      in table
+
+
+def test_a_complexity_record_that_cannot_be_used_is_refused_with_its_name(tmp_path):
+  from mfjax.exceptions import ComplexityRecordError
+  from mfjax.study.complexity import load_complexity, read_complexity
+
+  good = _complexity("tiny", {"maskfuser": (0.52, 0.219, 12.1), "transfuser": (0.73, 0.145, 10.6)})
+  (tmp_path / "complexity").mkdir()
+  path = tmp_path / "complexity" / "tiny.json"
+  path.write_text(json.dumps(good))
+  assert load_complexity(str(tmp_path)) == {"tiny": good}
+
+  def refused(data, match, name="tiny.json"):
+    bad = tmp_path / "complexity" / name
+    bad.write_text(data if isinstance(data, str) else json.dumps(data))
+    with pytest.raises(ComplexityRecordError, match=match) as error:
+      read_complexity(str(bad))
+    assert name in str(error.value)
+    bad.unlink()
+
+  refused('{"kind": "complexity", "rows": [', "not valid JSON")
+  refused(dict(good, kind="cell"), "not a complexity record")
+  refused(dict(good, schema=0), "schema 0")
+  refused({k: v for k, v in good.items() if k != "peak_gflops"}, r"lacks \['peak_gflops'\]")
+  refused(good, "belongs in tiny.json", name="cpu.json")
+  rows = copy.deepcopy(good["rows"])
+  del rows[1]["ms_b16"]
+  refused(dict(good, rows=rows), r"row 1 \(transfuser\) lacks \['ms_b16'\]")
+  rows = copy.deepcopy(good["rows"])
+  rows[0]["gflop_per_frame"] = float("nan")
+  refused(dict(good, rows=rows), r"\['gflop_per_frame'\] not finite and positive")
+  refused(dict(good, rows=good["rows"] + good["rows"][:1]), "variant 'maskfuser' twice")
+
+
+def test_bench_model_writes_the_complexity_record_a_report_reads(tmp_path, monkeypatch, capsys):
+  import sys
+
+  from experiments import bench_model
+  from mfjax.study.complexity import read_complexity
+
+  rows = [dict(variant="maskfuser", tables="I", row="MaskFuser", architecture="x", driving_params=520_000,
+               total_params=920_000, gflop_per_frame=0.219, ms_b1=12.1, ms_b16=236.3, preset="cpu")]
+  path = bench_model.write_complexity(str(tmp_path / "complexity"), "cpu", rows, (1, 16), 5, 97.6e9)
+  record = read_complexity(path)
+  assert path == str(tmp_path / "complexity" / "cpu.json")
+  assert record["rows"] == [{k: rows[0][k] for k in ("variant", "driving_params", "total_params", "gflop_per_frame",
+                                                     "tables", "ms_b1", "ms_b16")}]
+  assert record["peak_gflops"] == pytest.approx(97.6) and record["provenance"]["machine"]["platform"] == "cpu"
+  for argv in (["--json", str(tmp_path)], ["--variants", "--json", str(tmp_path), "--set", "model.dim=8"]):
+    monkeypatch.setattr(sys, "argv", ["bench_model", *argv])
+    with pytest.raises(SystemExit):
+      bench_model.main()
+    assert "--json goes with --variants and no --set" in capsys.readouterr().err
