@@ -2,6 +2,7 @@
 
     python -m experiments.attention --checkpoint mfjax/assets/cpu_imitation --out docs/attention_cpu_imitation.png
     python -m experiments.attention --checkpoint RUN --query bev:3,2 --query image:1,4 --layer 0
+    python -m experiments.attention --situations --out docs/attention_situations_cpu_imitation.png
 
 Renders the camera and LiDAR of a suite route's first frame (the closed
 loop's sensors, the route's weather), runs the network once in driving mode
@@ -10,6 +11,14 @@ the head-averaged attention weights that the chosen ViT block used (sown in
 `mfjax.layers.attention`, not recomputed) over the patches of the camera and
 the BEV. --world picks the world preset of the route (default cpu) and
 --set changes its fields (`world.*`). See mfjax/viz/attention.py.
+
+With --situations, the paper's figure instead: from the open-loop frame
+set of --suite (default longset6; --frames frames, rendered once and kept
+under --frames_cache, where the studies keep theirs), the clearest frame of
+each driving situation (`mfjax.eval.situations`: turning right, red light,
+following a car, straight, turning left), each painted with the attention
+its tokens receive averaged over every query, beside the predicted BEV,
+depth and semantics.
 """
 
 from __future__ import annotations
@@ -23,7 +32,7 @@ from . import config_flags
 def main(argv=None) -> str:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   config_flags.add_checkpoint(parser)
-  parser.add_argument("--suite", default="smoke")
+  parser.add_argument("--suite", default=None, help="route suite (default smoke; longset6 with --situations)")
   config_flags.add_world(parser, "cpu", " of the route")
   config_flags.add_set(parser, "world.traffic.num_vehicles=8", "overrides of the world")
   parser.add_argument("--route", type=int, default=0, help="suite route index (its first frame)")
@@ -34,7 +43,14 @@ def main(argv=None) -> str:
   parser.add_argument("--damage", choices=("none", "token"), default="none", help="token: MAE-mask the tokens at --ratio")
   parser.add_argument("--ratio", type=float, default=0.5)
   parser.add_argument("--out", default="docs/attention.png")
+  parser.add_argument("--situations", action="store_true",
+                      help="the paper's figure: averaged attention in one frame per driving situation")
+  parser.add_argument("--frames", type=int, default=256, help="--situations: frames of the open-loop set searched")
+  parser.add_argument("--frames_cache", default="runs/study/_frames", help="--situations: where the frame set is kept")
   args = parser.parse_args(argv)
+  if args.situations and (args.query or args.damage != "none"):
+    parser.error("--situations averages over every query of undamaged frames: no --query or --damage with it")
+  args.suite = args.suite or ("longset6" if args.situations else "smoke")
 
   import jax.numpy as jnp
   import numpy as np
@@ -57,6 +73,8 @@ def main(argv=None) -> str:
   except ValueError as error:
     parser.error(str(error))
   suite, world = get_suite(args.suite), config.world
+  if args.situations:
+    return _situations(args, config, params, label, suite)
   agent = model_agent(config, params, damage="token" if args.damage == "token" else "patch")
   batch = [ep for ep in episodes(suite, world, [0.0], 1) if ep.spec.index == args.route]
   if not batch:
@@ -77,6 +95,63 @@ def main(argv=None) -> str:
                         np.asarray(attention[0, block]), queries, args.out, title)
   print(f"wrote {path}")
   return path
+
+
+def _situations(args, config, params, label, suite) -> str:
+  import jax
+  import numpy as np
+
+  from mfjax.eval.open_loop import build_frame_set, frame_set_cache
+  from mfjax.eval.situations import pick_situations
+  from mfjax.viz.attention import joint_attention, plot_situations
+
+  os.makedirs(args.frames_cache, exist_ok=True)
+  frames = build_frame_set(suite, config.world, config, args.frames, verbose=True,
+                           cache=frame_set_cache(args.frames_cache, suite, config.world, config, args.frames))
+  picks = pick_situations(frames.labels, config)
+  if not picks:
+    raise SystemExit(f"none of the {args.frames} frames of {suite.tag} shows a situation of mfjax.eval.situations")
+  index = np.asarray([i for _, i in picks])
+  inputs = jax.tree.map(lambda x: x[index], frames.inputs)
+  attention, predictions = joint_attention(config, params, inputs)
+  block = args.layer % config.model.vit_layers
+  expert = np.asarray(frames.labels.waypoints)[index, -1]  # [K, 2] m, vehicle frame
+  names = [f"{name}\nframe {i}, route {frames.suite_index[i]}\nexpert ends at ({x:.1f}, {y:.1f}) m"
+           for (name, i), (x, y) in zip(picks, expert)]
+  title = (f"{label}: shared-ViT block {block}, attention averaged over every query token, "
+           f"{len(picks)} frames of {suite.tag}'s open-loop set")
+  path = plot_situations(config, inputs, np.asarray(attention[:, block]), predictions, names, args.out, title)
+  print(f"wrote {path}: " + ", ".join(f"{name} = frame {i}" for name, i in picks))
+  _camera_shares(config, params, frames, block)
+  return path
+
+
+def _camera_shares(config, params, frames, block: int, batch: int = 32) -> None:
+  """Prints, per situation, the camera's share of the attention averaged over every query, over all the frames of
+  the set that show it (a picture is one frame; this is every frame)."""
+  import jax
+  import numpy as np
+
+  from mfjax.encodings import token_grids
+  from mfjax.eval.situations import situation_scores
+  from mfjax.viz.attention import averaged_attention, joint_attention
+
+  (ih, iw), _ = token_grids(config)
+  count = len(frames.suite_index)
+  shares = []
+  for start in range(0, count, batch):
+    index = np.minimum(np.arange(start, start + batch), count - 1)  # the last batch padded: one compile
+    attention, _ = joint_attention(config, params, jax.tree.map(lambda x: x[index], frames.inputs))
+    received = averaged_attention(np.asarray(attention[:, block]))  # [batch, N]
+    shares.append(received[: count - start, : ih * iw].sum(-1))
+  shares = np.concatenate(shares)[:count]  # [N frames]
+  print(f"camera share of the averaged attention, block {block}, over the {count} frames: "
+        f"{100 * shares.mean():.1f} % (std {100 * shares.std(ddof=1):.1f})")
+  for name, score in situation_scores(frames.labels, config).items():
+    shown = np.isfinite(score)
+    if shown.sum() > 1:
+      print(f"  {name:16} {shown.sum():4d} frames: {100 * shares[shown].mean():.1f} % (std "
+            f"{100 * shares[shown].std(ddof=1):.1f}); the other frames {100 * shares[~shown].mean():.1f} %")
 
 
 if __name__ == "__main__":

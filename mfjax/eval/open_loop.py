@@ -229,6 +229,17 @@ def _render_frames(suite: Suite, world: WorldConfig, sensors: SensorConfig, num_
       spec=json.dumps(spec, sort_keys=True))
 
 
+def frame_set_cache(cache_dir: str, suite: Suite, world: WorldConfig | str, sensors: SensorConfig | Config,
+                    num_frames: int) -> str:
+  """CACHE_DIR/<suite>_<world>_<N>_<hash of the spec>.npz: where a frame set of seed 0 is kept, so that every
+  model whose sensors match (every cell of every study, the attention figure) renders it once."""
+  import hashlib
+
+  spec = frame_set_spec(suite, world, _sensors(sensors), num_frames)
+  digest = hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:12]
+  return os.path.join(cache_dir, f"{suite.name}_{as_world(world).name}_{int(num_frames)}_{digest}.npz")
+
+
 def build_frame_set(suite: Suite, world: WorldConfig | str, sensors: SensorConfig | Config, num_frames: int,
                     seed: int = 0, warmup_s: float = 2.0, stride_s: float = 1.0, cache: Optional[str] = None,
                     verbose: bool = False) -> OpenLoopFrames:

@@ -490,15 +490,13 @@ def open_loop_run(run_dir: str, suite: str, world: str, num_frames: int, mask_ra
   so every cell of every study whose sensors match renders it once and all are scored on the same frames.
   """
   from mfjax.eval import get_suite
-  from mfjax.eval.open_loop import build_frame_set, frame_set_spec, open_loop_metrics
+  from mfjax.eval.open_loop import build_frame_set, frame_set_cache, open_loop_metrics
 
   if load_model is None:
     from mfjax.checkpoints import load_model
   config, params, _ = load_model(run_dir)
-  spec = frame_set_spec(get_suite(suite), world, config, num_frames)
-  digest = hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:12]
   frames = build_frame_set(get_suite(suite), world, config, num_frames,
-                           cache=os.path.join(cache_dir, f"{suite}_{world}_{num_frames}_{digest}.npz"))
+                           cache=frame_set_cache(cache_dir, get_suite(suite), world, config, num_frames))
   return {mode: open_loop_metrics(config, params, frames, mask_ratios, damage=mode)["ratios"] for mode in damage}
 
 

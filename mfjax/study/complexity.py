@@ -40,6 +40,7 @@ from mfjax.study.spec import Row, Study
 COMPLEXITY_SCHEMA = 1
 COMPLEXITY_DIR = "complexity"  # under the results root
 PAPER_PRESET = "paper"
+NOTES_START = "Measured: "  # the line after a complexity table (and a blank line): where and how it was measured
 _ROW_KEYS = ("variant", "driving_params", "total_params", "gflop_per_frame")
 
 
@@ -150,8 +151,12 @@ def _measured(record: dict) -> str:
 
 
 def _figure(x: float) -> str:
-  """A positive figure at about 3-4 significant digits: 0.219, 47.5, 11438."""
+  """A positive figure at about 3-4 significant digits: 0.219, 47.5, 502.4, 11438."""
   return f"{x:.3f}" if x < 10 else f"{x:.1f}" if x < 1000 else f"{x:.0f}"
+
+
+def _ms(x: float) -> str:
+  return f"{x:.1f}" if x < 1000 else f"{x:.0f}"
 
 
 def complexity_table(study: Study, records: Sequence[dict], complexity: Mapping[str, dict], mode: str) -> Optional[str]:
@@ -178,17 +183,17 @@ def complexity_table(study: Study, records: Sequence[dict], complexity: Mapping[
         cells += ["-"] * (2 + len(batches))
         continue
       cells += [f"{size['driving_params'] / 1e6:.2f}", _figure(size["gflop_per_frame"]),
-                *(_figure(size[f"ms_b{b}"]) for b in batches)]
+                *(_ms(size[f"ms_b{b}"]) for b in batches)]
     ci = r["ci"]
     lines.append(f"| {r['row']} | {r['variant']} | {r['seeds']} | {r['ds']:.1f} | [{ci.low:.1f}, {ci.high:.1f}] | "
                  + " | ".join(cells) + " |")
   left_out = [spec.name for spec in study.rows if spec.trained and _model_overrides(study, spec)]
-  notes = ["", "Measured: " + "; ".join(_measured(complexity[p]) for p in presets) + "."]
+  notes = NOTES_START + "; ".join(_measured(complexity[p]) for p in presets) + "."
   if own["batches"][0] != 1:
-    notes.append(f"GFLOP per frame at batch {own['batches'][0]}.")
+    notes += f" GFLOP per frame at batch {own['batches'][0]}."
   if left_out:
-    notes.append(f"Left out (their networks are not their variants'; `model.*` overrides): {', '.join(left_out)}.")
-  return "\n".join(lines + notes)
+    notes += f" Left out (their networks are not their variants'; `model.*` overrides): {', '.join(left_out)}."
+  return "\n".join(lines + ["", notes])
 
 
 def plot_complexity(study: Study, records: Sequence[dict], complexity: Mapping[str, dict], mode: str,
@@ -205,9 +210,9 @@ def plot_complexity(study: Study, records: Sequence[dict], complexity: Mapping[s
   if not shows_complexity(study, rows):
     return None
   batch = complexity[study.config]["batches"][0]
-  fig, axes = plt.subplots(1, 2, figsize=(10.0, 4.2), sharey=True)
+  fig, axes = plt.subplots(1, 2, figsize=(11.5, 4.2), sharey=True)
   colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-  panels = ((lambda s: s["driving_params"] / 1e6, f"driving network's parameters (M, `{study.config}` preset)"),
+  panels = ((lambda s: s["driving_params"] / 1e6, f"driving network's parameters (M, {study.config} preset)"),
             (lambda s: 1e3 * batch / s[f"ms_b{batch}"], f"frames per second at batch {batch} (this machine)"))
   for ax, (x_of, label) in zip(axes, panels):
     for k, r in enumerate(rows):
@@ -215,12 +220,13 @@ def plot_complexity(study: Study, records: Sequence[dict], complexity: Mapping[s
       colour = colours[k % len(colours)]
       ci = r["ci"]
       ax.errorbar([x], [r["ds"]], yerr=[[r["ds"] - ci.low], [ci.high - r["ds"]]], marker="o", capsize=3,
-                  color=colour, markerfacecolor=colour if r["seeds"] > 1 else "white")
-      ax.annotate(r["row"], (x, r["ds"]), textcoords="offset points", xytext=(4, 4), fontsize=7)
+                  color=colour, markerfacecolor=colour if r["seeds"] > 1 else "white",
+                  label=f"{r['row']} ({r['seeds']} seed{'s' if r['seeds'] > 1 else ''})")
     ax.set_xlabel(label, fontsize=8)
     ax.grid(alpha=0.3)
   axes[0].set_ylabel(f"DS at r = 0 ({mode}), mean over seeds, 95 % CI")
   axes[0].set_ylim(0, 105)
+  axes[1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5), frameon=False)
   fig.suptitle(f"study {study.name}: driving score against complexity (hollow: one seed); peak "
                f"{complexity[study.config]['peak_gflops']:.0f} GFLOP/s in the timing run", fontsize=9)
   fig.tight_layout()

@@ -659,8 +659,8 @@ TABLE_MARKER = re.compile(r"<!-- (\w+) (\w+)( cost| complexity)? -->")
 def refresh_tables(text: str, results_root: str = "results", only: Optional[str] = None) -> str:
   """`text` with the table after each TABLE_MARKER line rebuilt from the committed records (every study's, or
   study `only`'s): `summary_table`, `change_summary_table` after a 'cost' marker, `complexity_table` (with the
-  committed complexity records, and its notes) after a 'complexity' marker."""
-  from mfjax.study.complexity import complexity_table, load_complexity
+  committed complexity records, and its line of notes) after a 'complexity' marker."""
+  from mfjax.study.complexity import NOTES_START, complexity_table, load_complexity
 
   lines, out, i = text.split("\n"), [], 0
   complexity = None
@@ -681,10 +681,9 @@ def refresh_tables(text: str, results_root: str = "results", only: Optional[str]
     out.extend((table or "").split("\n"))
     while i < len(lines) and lines[i].startswith("|"):  # the table as it was
       i += 1
-    if marker.group(3) == " complexity":  # ... and its notes: the lines up to the next blank one
-      i += 1 if i < len(lines) and lines[i] == "" else 0
-      while i < len(lines) and lines[i]:
-        i += 1
+    if (marker.group(3) == " complexity" and i + 1 < len(lines) and lines[i] == ""
+        and lines[i + 1].startswith(NOTES_START)):  # ... and its line of notes, after a blank line
+      i += 2
   return "\n".join(out)
 
 

@@ -2,6 +2,7 @@
 
     attention, predictions = joint_attention(config, params, inputs)     # [B, layers, N, N], head-averaged
     plot_attention(config, image, lidar_bev, attention[0, -1], queries, "attention.png")
+    plot_situations(config, inputs, attention[:, -1], predictions, names, "situations.png")  # the paper's figure
 
 The weights are the ones the network used: `MultiHeadAttention` sows the
 head-averaged softmax of every block into the 'intermediates' collection
@@ -13,6 +14,12 @@ image token covers a patch of model.token_px (8 * patch_size) pixels of the
 stitched camera, each BEV token model.token_px cells of the LiDAR histogram (LiDAR frame,
 row 0 farthest, forward up, column 0 leftmost), so a key's weight is
 painted over its patch.
+
+The paper's figure ("Averaging attention visualization on joint tokens")
+averages over the queries: `plot_situations` paints, per driving situation
+(`mfjax.eval.situations`), the attention each key receives averaged over
+every query token of the joint sequence, beside the BEV, depth and
+semantics the network predicts for that frame.
 """
 
 from __future__ import annotations
@@ -87,6 +94,75 @@ def split_row(config: Config, row: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
   return row[: ih * iw].reshape(ih, iw), row[ih * iw:].reshape(bh, bw)
 
 
+def _save(fig, path: str, title: str = "", dpi: int = 110) -> str:
+  if title:
+    fig.suptitle(title, fontsize=10)
+  fig.tight_layout()
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  fig.savefig(path, dpi=dpi)
+  plt.close(fig)
+  return path
+
+
+def _paint(ax, base: np.ndarray, amap: np.ndarray, px: int) -> None:
+  """`base` ([H, W, 3] or [H, W] gray) with each key patch (px x px) coloured by its weight over the largest
+  (inferno), at opacity 0.9 * sqrt of that ratio, so unattended patches show the sensor underneath."""
+  ax.imshow(base, cmap=None if base.ndim == 3 else "gray", interpolation="nearest")
+  weight = np.kron(amap, np.ones((px, px))) / max(amap.max(), 1e-12)  # each key's weight, 1 = the panel's largest
+  overlay = plt.get_cmap("inferno")(weight)
+  overlay[..., 3] = 0.9 * np.sqrt(weight)
+  ax.imshow(overlay, interpolation="nearest")
+
+
+def averaged_attention(attention: np.ndarray) -> np.ndarray:
+  """[..., N, N] one block's maps -> [..., N]: the attention each key receives, averaged over every query."""
+  return np.asarray(attention, np.float64).mean(axis=-2)
+
+
+def plot_situations(config: Config, inputs, attention: np.ndarray, predictions, names: Sequence[str], path: str,
+                    title: str = "") -> str:
+  """The paper's attention figure: one row per frame, named by its situation.
+
+  Args:
+    inputs: SensorInput of K frames (image [K, H, W, 3] in [0, 1], lidar_bev [K, S, S, 2]).
+    attention: [K, N, N] one block's head-averaged maps (`joint_attention(...)[0][:, block]`).
+    predictions: the network's Predictions for those frames (bev, depth, semantics, waypoints).
+    names: K row labels (the situations); the predicted last waypoint (x forward, y left, m) is added to each.
+
+  Columns: the range view and the LiDAR BEV, each painted with the attention its tokens receive averaged over
+  every query (`averaged_attention`; each panel scaled to its largest key, its share of the attention in its
+  title), then the predicted BEV map, depth and camera semantics (colours of `mfjax.eval.gifs`).
+  """
+  from mfjax.eval.gifs import BEV_COLOURS, SEMANTIC_COLOURS
+
+  px = config.model.token_px
+  images, bevs = np.asarray(inputs.image), np.asarray(inputs.lidar_bev)
+  received = averaged_attention(attention)  # [K, N]
+  bev_pred = np.asarray(predictions.bev).argmax(-1)  # [K, s, s]
+  semantics = np.asarray(predictions.semantics).argmax(-1)  # [K, h, w]
+  depth = np.asarray(predictions.depth)  # [K, h, w] in [0, 1]
+  waypoints = np.asarray(predictions.waypoints)  # [K, T, 2] m, vehicle frame
+  aspect = images.shape[2] / images.shape[1]
+  fig, axes = plt.subplots(len(names), 5, figsize=(3.0 * aspect + 9.0, 2.6 * len(names)), squeeze=False,
+                           gridspec_kw={"width_ratios": [aspect, 1.0, 1.0, aspect / 2, aspect / 2]})
+  for k, name in enumerate(names):
+    image_map, bev_map = split_row(config, received[k])
+    _paint(axes[k, 0], images[k], image_map, px)
+    _paint(axes[k, 1], np.clip(bevs[k].sum(-1), 0, 1), bev_map, px)
+    axes[k, 2].imshow(BEV_COLOURS[bev_pred[k]], interpolation="nearest")
+    axes[k, 3].imshow(depth[k], cmap="magma", vmin=0.0, vmax=1.0, interpolation="nearest")
+    axes[k, 4].imshow(SEMANTIC_COLOURS[semantics[k]], interpolation="nearest")
+    x, y = waypoints[k, -1]
+    axes[k, 0].set_ylabel(f"{name}\npredicted last waypoint\n({x:.1f}, {y:.1f}) m", fontsize=8)
+    for col, label in enumerate((f"range view: {100 * image_map.sum():.0f} % of the attention",
+                                 f"LiDAR BEV: {100 * bev_map.sum():.0f} %", "predicted BEV", "predicted depth",
+                                 "predicted semantics")):
+      axes[k, col].set_title(label, fontsize=8)
+      axes[k, col].set_xticks([])
+      axes[k, col].set_yticks([])
+  return _save(fig, path, title, dpi=100)
+
+
 def plot_attention(config: Config, image: np.ndarray, lidar_bev: np.ndarray, attention: np.ndarray,
                    queries: Sequence[tuple[str, int, int]], path: str, title: str = "") -> str:
   """One row per query: its attention over the camera (range view) and over the LiDAR BEV.
@@ -109,11 +185,7 @@ def plot_attention(config: Config, image: np.ndarray, lidar_bev: np.ndarray, att
     image_map, bev_map = split_row(config, row)
     for k, (ax, base, amap, name) in enumerate(((axes[q, 0], image, image_map, "image"),
                                                  (axes[q, 1], bev_gray, bev_map, "bev"))):
-      ax.imshow(base, cmap=None if base.ndim == 3 else "gray", interpolation="nearest")
-      weight = np.kron(amap, np.ones((px, px))) / max(amap.max(), 1e-12)  # each key's weight, 1 = the panel's largest
-      overlay = plt.get_cmap("inferno")(weight)
-      overlay[..., 3] = 0.9 * np.sqrt(weight)  # unattended patches stay see-through
-      ax.imshow(overlay, interpolation="nearest")
+      _paint(ax, base, amap, px)
       if name == modality:
         ax.add_patch(plt.Rectangle((c * px - 0.5, r * px - 0.5), px, px, fill=False, edgecolor="cyan", linewidth=2))
       share = amap.sum()
@@ -121,10 +193,4 @@ def plot_attention(config: Config, image: np.ndarray, lidar_bev: np.ndarray, att
       ax.set_title(f"query {modality}[{r},{c}] -> {label}\n{100 * share:.0f} % of its attention", fontsize=9)
       ax.set_xticks([])
       ax.set_yticks([])
-  if title:
-    fig.suptitle(title, fontsize=10)
-  fig.tight_layout()
-  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-  fig.savefig(path, dpi=110)
-  plt.close(fig)
-  return path
+  return _save(fig, path, title)

@@ -28,7 +28,7 @@ def token_model(tiny_state):
 
 def test_test_time_token_masking_is_mae_masking_and_its_attention_is_sown(token_model, tmp_path):
   """token_keep (traced count, every token encoded, attention to visible keys) = MAE's removal at a static ratio."""
-  from mfjax.viz.attention import default_queries, joint_attention, plot_attention
+  from mfjax.viz.attention import averaged_attention, default_queries, joint_attention, plot_attention, plot_situations
 
   config, inputs, params = token_model
   model = build_model(config)
@@ -49,6 +49,15 @@ def test_test_time_token_masking_is_mae_masking_and_its_attention_is_sown(token_
   path = plot_attention(config, np.asarray(inputs.image[0]), np.asarray(inputs.lidar_bev[0]), attention[0, -1],
                         default_queries(config), str(tmp_path / "attention.png"))
   assert (tmp_path / "attention.png").stat().st_size > 1000 and path.endswith("attention.png")
+  # The paper's figure averages over the queries: what each key receives, [B, N], a distribution over the keys
+  # with nothing on the removed ones.
+  received = averaged_attention(attention[:, -1])
+  np.testing.assert_allclose(received, attention[:, -1].mean(1), rtol=1e-6)
+  np.testing.assert_allclose(received.sum(-1), 1.0, atol=1e-5)
+  np.testing.assert_array_equal(received[~np.asarray(keep)], 0.0)
+  path = plot_situations(config, inputs, attention[:, -1], predictions, ["red light", "straight"],
+                         str(tmp_path / "situations.png"), "title")
+  assert (tmp_path / "situations.png").stat().st_size > 10_000
 
 
 def test_agent_token_damage_keeps_the_ratios_count_per_route(token_model):

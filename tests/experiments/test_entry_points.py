@@ -74,6 +74,15 @@ print(json.dumps(out))
 """
 
 
+def test_the_attention_figure_by_situation_refuses_a_query_or_damage(capsys):
+  from experiments import attention
+
+  for extra in (["--query", "bev:0,0"], ["--damage", "token"]):
+    with pytest.raises(SystemExit):
+      attention.main(["--situations", *extra])
+    assert "--situations averages over every query of undamaged frames" in capsys.readouterr().err
+
+
 def test_every_entry_point_is_in_experiments_and_listed():
   """Every `__main__` lives in experiments/ and is in HELP_MODULES; pyproject.toml lists every package."""
   import pathlib

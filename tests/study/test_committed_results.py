@@ -1,6 +1,7 @@
 """The committed results agree with themselves: each study's REPORT.md is what its committed records give, and the
 README's tables beside the paper are those reports' (`<!-- STUDY MODE -->` before each, `<!-- STUDY MODE cost -->`
-before a table of what damage costs).
+before a table of what damage costs, `<!-- STUDY MODE complexity -->` before one of the rows' sizes and speed, from
+the committed `results/complexity/<preset>.json`).
 
 So a record committed without rebuilding its report (`python -m experiments.study NAME --report`), or a README
 table left behind by a rebuilt one, fails here. Figures are not rebuilt (their lines are left out of the compare).
@@ -15,6 +16,7 @@ import re
 import pytest
 
 from mfjax.study import build_report, load_study, study_names
+from mfjax.study.complexity import complexity_table, load_complexity
 from mfjax.study.report import TABLE_MARKER, load_records, refresh_tables, summary_table
 from mfjax.study.spec import STUDIES_DIR
 
@@ -35,7 +37,7 @@ def test_the_paper_tables_studies_have_reports():
 @pytest.mark.parametrize("name", STUDIES)
 def test_each_committed_report_is_what_its_records_give(name):
   study = load_study(name)
-  built = build_report(study, load_records(study, RESULTS))["markdown"]
+  built = build_report(study, load_records(study, RESULTS), complexity=load_complexity(RESULTS))["markdown"]
   with open(os.path.join(RESULTS, name, "REPORT.md")) as f:
     committed = f.read()
   assert _without_figures(committed) == _without_figures(built), (
@@ -46,13 +48,22 @@ def test_each_committed_report_is_what_its_records_give(name):
 def test_the_readme_tables_are_the_reports():
   with open(os.path.join(ROOT, "README.md")) as f:
     readme = f.read()
-  markers = {(m.group(1), bool(m.group(3))) for m in TABLE_MARKER.finditer(readme)}
-  assert markers >= {("damage", False), ("fusion", False), ("pretrain", False), ("damage", True)}
+  markers = {(m.group(1), m.group(3)) for m in TABLE_MARKER.finditer(readme)}
+  assert markers >= {("damage", None), ("fusion", None), ("pretrain", None), ("damage", " cost"),
+                     ("main", " complexity")}
   rebuilt = refresh_tables(readme, RESULTS)
   stale = [line for line in difflib.unified_diff(readme.splitlines(), rebuilt.splitlines(), lineterm="", n=0)
-           if line.startswith(("-|", "+|"))]
+           if line.startswith(("-", "+")) and not line.startswith(("---", "+++"))]
   assert not stale, ("README.md's tables are not the reports': run `python -m experiments.study NAME --report "
                      "--readme README.md`\n" + "\n".join(stale[:6]))
+
+
+def test_the_committed_complexity_records_cover_every_network_the_studies_train():
+  complexity = load_complexity(RESULTS)
+  assert {"cpu", "paper"} <= set(complexity)
+  variants = {row.variant for name in STUDIES for row in load_study(name).rows if row.trained}
+  for preset in ("cpu", "paper"):
+    assert variants <= {r["variant"] for r in complexity[preset]["rows"]}, preset
 
 
 def test_refreshing_replaces_only_the_marked_tables():
@@ -60,6 +71,13 @@ def test_refreshing_replaces_only_the_marked_tables():
   text = "intro\n\n<!-- pretrain patch -->\n| old | table |\n|---|---|\n\nafter\n| an unmarked | table |\n"
   assert refresh_tables(text, RESULTS) == f"intro\n\n<!-- pretrain patch -->\n{table}\n\nafter\n| an unmarked | table |\n"
   assert refresh_tables(text, RESULTS, only="fusion") == text
+  # a complexity table is followed by its line of notes, which is rebuilt with it; what follows is kept
+  table = complexity_table(load_study("main"), load_records(load_study("main"), RESULTS), load_complexity(RESULTS),
+                           "patch")
+  assert table.split("\n")[-1].startswith("Measured: ") and table.split("\n")[-2] == ""
+  for old in ("| old |\n|---|\n\nMeasured: on another machine.\n", "| old |\n|---|\n"):
+    text = f"<!-- main patch complexity -->\n{old}\n- a bullet\n- another\n"
+    assert refresh_tables(text, RESULTS) == f"<!-- main patch complexity -->\n{table}\n\n- a bullet\n- another\n"
 
 
 def test_the_report_cli_rebuilds_that_studys_readme_tables(tmp_path, capsys):
