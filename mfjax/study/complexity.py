@@ -2,8 +2,9 @@
 
     python -m experiments.bench_model --variants --configs cpu,paper --json results/complexity
     complexity = load_complexity("results")                       # {preset: record} of results/complexity/*.json
-    complexity_table(study, records, complexity, "patch")         # markdown, one line per row
-    plot_complexity(study, records, complexity, "patch", path)    # DS against parameters and against frames/s
+    scores = report.undamaged_scores(study, records, "patch")     # {row: (seeds, DS, interval)}
+    complexity_table(study, scores, complexity)                   # markdown, one line per row
+    plot_complexity(study, scores, complexity, "patch", path)     # DS against parameters and against frames/s
 
 A complexity record (`results/complexity/<preset>.json`, schema
 COMPLEXITY_SCHEMA) is what `experiments.bench_model --variants --json DIR`
@@ -19,9 +20,10 @@ peak beside it and only ratios between rows measured in one run mean much.
 A study's complexity table has one line per trained row whose network is its
 variant at the study's preset (a row that overrides `model.*` fields is left
 out, and named): its mean DS over seeds at mask ratio 0 under one damage mode
-with the 95 % interval of `report.driving_table`, and its variant's size and
-speed at the study's preset and, where a record for it is committed, at the
-`paper` preset (which no study trains on two cores: sizes only, no DS).
+with the 95 % interval of `report.driving_table` (`report.undamaged_scores`
+gives them), and its variant's size and speed at the study's preset and,
+where a record for it is committed, at the `paper` preset (which no study
+trains on two cores: sizes only, no DS).
 """
 
 from __future__ import annotations
@@ -42,10 +44,6 @@ COMPLEXITY_DIR = "complexity"  # under the results root
 PAPER_PRESET = "paper"
 NOTES_START = "Measured: "  # the line after a complexity table (and a blank line): where and how it was measured
 _ROW_KEYS = ("variant", "driving_params", "total_params", "gflop_per_frame")
-
-
-def complexity_path(results_root: str, preset: str) -> str:
-  return os.path.join(results_root, COMPLEXITY_DIR, f"{preset}.json")
 
 
 def complexity_record(preset: str, rows: Sequence[Mapping], batches: Sequence[int], repeats: int, peak_flops: float,
@@ -111,29 +109,25 @@ def _model_overrides(study: Study, row: Row) -> list[str]:
   return [o for s in sets for o in s if o.split("=", 1)[0].strip().startswith("model.")]
 
 
-def complexity_rows(study: Study, records: Sequence[dict], complexity: Mapping[str, dict], mode: str) -> list[dict]:
-  """One dict per trained row with results under `mode` at ratio 0 whose network is its variant at the study's
-  preset, in study order: row, variant, seeds, ds (mean over seeds), ci (the two-level bootstrap of
-  `report.driving_table`), and `sizes`: {preset: the variant's record row} for the study's preset and `paper`.
-  [] without a record for the study's preset."""
-  from mfjax.study.report import DS_RANGE, _by_row, _seed_means, route_matrix
+Score = tuple[int, float, stats.Interval]  # seeds, mean DS over seeds, its 95 % interval (`report.undamaged_scores`)
 
+
+def complexity_rows(study: Study, scores: Mapping[str, Score], complexity: Mapping[str, dict]) -> list[dict]:
+  """One dict per trained row with a score whose network is its variant at the study's preset, in study order:
+  row, variant, seeds, ds, ci, and `sizes`: {preset: the variant's record row} for the study's preset and
+  `paper`. [] without a record for the study's preset."""
   if study.config not in complexity:
     return []
   by_variant = {p: {r["variant"]: r for r in complexity[p]["rows"]} for p in {study.config, PAPER_PRESET}
                 if p in complexity}
-  rows = _by_row(records)
   out = []
   for spec in study.rows:
-    recs = rows.get(spec.name)
-    if not spec.trained or not recs or _model_overrides(study, spec):
+    if not spec.trained or spec.name not in scores or _model_overrides(study, spec):
       continue
-    matrix = route_matrix(recs, mode, 0.0)
-    if matrix is None or spec.variant not in by_variant[study.config]:
+    if spec.variant not in by_variant[study.config]:
       continue
-    out.append({"row": spec.name, "variant": spec.variant, "seeds": len(matrix),
-                "ds": float(_seed_means(recs, mode, 0.0, "ds").mean()),
-                "ci": stats.seeds_routes_mean_ci(matrix, bounds=DS_RANGE),
+    seeds, ds, ci = scores[spec.name]
+    out.append({"row": spec.name, "variant": spec.variant, "seeds": seeds, "ds": ds, "ci": ci,
                 "sizes": {p: v[spec.variant] for p, v in by_variant.items() if spec.variant in v}})
   return out
 
@@ -159,10 +153,11 @@ def _ms(x: float) -> str:
   return f"{x:.1f}" if x < 1000 else f"{x:.0f}"
 
 
-def complexity_table(study: Study, records: Sequence[dict], complexity: Mapping[str, dict], mode: str) -> Optional[str]:
-  """Markdown: per row, DS at ratio 0 with its interval beside the variant's parameters, GFLOP per frame and
-  latency at the study's preset (and the paper preset's sizes); None without a record or a second network."""
-  rows = complexity_rows(study, records, complexity, mode)
+def complexity_table(study: Study, scores: Mapping[str, Score], complexity: Mapping[str, dict]) -> Optional[str]:
+  """Markdown: per row, its undamaged DS with the interval beside the variant's parameters, GFLOP per frame and
+  latency at the study's preset (and the paper preset's sizes), then a line of notes (NOTES_START: where it was
+  measured); None without a record or a second network."""
+  rows = complexity_rows(study, scores, complexity)
   if not shows_complexity(study, rows):
     return None
   own = complexity[study.config]
@@ -196,7 +191,7 @@ def complexity_table(study: Study, records: Sequence[dict], complexity: Mapping[
   return "\n".join(lines + ["", notes])
 
 
-def plot_complexity(study: Study, records: Sequence[dict], complexity: Mapping[str, dict], mode: str,
+def plot_complexity(study: Study, scores: Mapping[str, Score], complexity: Mapping[str, dict], mode: str,
                     path: str) -> Optional[str]:
   """Two panels, as the paper's Fig. "pvp": each row's DS at ratio 0 (95 % interval) against its driving network's
   parameters, and against its frames per second at batch 1, at the study's preset. Hollow: one seed. None
@@ -206,7 +201,7 @@ def plot_complexity(study: Study, records: Sequence[dict], complexity: Mapping[s
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 
-  rows = complexity_rows(study, records, complexity, mode)
+  rows = complexity_rows(study, scores, complexity)
   if not shows_complexity(study, rows):
     return None
   batch = complexity[study.config]["batches"][0]

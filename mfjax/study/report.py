@@ -54,6 +54,7 @@ import numpy as np
 
 from mfjax.eval import stats
 from mfjax.study.cell import read_record
+from mfjax.study.complexity import NOTES_START, complexity_table, load_complexity, plot_complexity
 from mfjax.study.spec import STAGES, Row, Study, load_study
 
 OPEN_LOOP_METRICS = ("waypoint_l1_m", "bev_miou", "semantics_miou", "depth_l1_m")  # mfjax.eval.open_loop's
@@ -563,6 +564,19 @@ def plot_training(study: Study, records: Sequence[dict], stage: str, path: str) 
   return path
 
 
+def undamaged_scores(study: Study, records: Sequence[dict], mode: str) -> dict[str, tuple[int, float, stats.Interval]]:
+  """{row: (seeds, mean DS over seeds, 95 % interval)} of every trained row with results at ratio 0 under `mode`:
+  the numbers of `driving_table`'s ratio-0 line."""
+  out = {}
+  for name, recs in _by_row(records).items():
+    matrix = route_matrix(recs, mode, 0.0)
+    if recs[0]["seed"] is None or matrix is None:
+      continue
+    out[name] = (len(matrix), float(_seed_means(recs, mode, 0.0, "ds").mean()),
+                 stats.seeds_routes_mean_ci(matrix, bounds=DS_RANGE))
+  return out
+
+
 def complexity_mode(study: Study) -> Optional[str]:
   """The damage mode whose ratio 0 is the undamaged drive (the first that is not a sensor drop), or None."""
   return next((m for m in study.evaluation.damage if not m.endswith("_drop")), None)
@@ -574,8 +588,6 @@ def build_report(study: Study, records: Sequence[dict], figures_dir: Optional[st
 
   `complexity` ({preset: record}, `complexity.load_complexity`) adds the rows' sizes and speed beside their
   undamaged DS, where it holds the study's preset and the rows span two networks or more."""
-  from mfjax.study.complexity import complexity_table, plot_complexity
-
   rows = _by_row(records)
   done = sum(len(v) for v in rows.values())
   lines = [f"# Study `{study.name}`", "", study.description.strip(), "",
@@ -625,14 +637,15 @@ def build_report(study: Study, records: Sequence[dict], figures_dir: Optional[st
         figures.append(forest)
         lines += [f"![differences from {study.reference}, {mode}](figures/differences_{mode}.png)", ""]
   mode = complexity_mode(study)
-  table = complexity_table(study, records, complexity or {}, mode) if mode else None
+  scores = undamaged_scores(study, records, mode) if mode else {}
+  table = complexity_table(study, scores, complexity or {}) if mode else None
   if table:
     lines += ['## Complexity (the paper\'s Fig. "pvp")', "",
               f"Each row's driving score at ratio 0 under `{mode}` damage, beside the size and speed of its driving "
               "network: the forward pass with every head, random weights (`python -m experiments.bench_model "
               "--variants --json results/complexity`).", "", table, ""]
     if figures_dir:
-      figures.append(plot_complexity(study, records, complexity, mode,
+      figures.append(plot_complexity(study, scores, complexity, mode,
                                      os.path.join(figures_dir, f"complexity_{mode}.png")))
       lines += [f"![DS against complexity, {mode}](figures/complexity_{mode}.png)", ""]
   if figures_dir:
@@ -660,8 +673,6 @@ def refresh_tables(text: str, results_root: str = "results", only: Optional[str]
   """`text` with the table after each TABLE_MARKER line rebuilt from the committed records (every study's, or
   study `only`'s): `summary_table`, `change_summary_table` after a 'cost' marker, `complexity_table` (with the
   committed complexity records, and its line of notes) after a 'complexity' marker."""
-  from mfjax.study.complexity import NOTES_START, complexity_table, load_complexity
-
   lines, out, i = text.split("\n"), [], 0
   complexity = None
   while i < len(lines):
@@ -674,7 +685,7 @@ def refresh_tables(text: str, results_root: str = "results", only: Optional[str]
     records = load_records(study, results_root)
     if marker.group(3) == " complexity":
       complexity = load_complexity(results_root) if complexity is None else complexity
-      table = complexity_table(study, records, complexity, marker.group(2))
+      table = complexity_table(study, undamaged_scores(study, records, marker.group(2)), complexity)
     else:
       table_of = change_summary_table if marker.group(3) else summary_table
       table = table_of(study, records, marker.group(2))
@@ -693,8 +704,6 @@ def write_report(study: Study, results_root: str = "results") -> dict:
   out_dir = os.path.join(results_root, study.name)
   figures_dir = os.path.join(out_dir, "figures")
   os.makedirs(figures_dir, exist_ok=True)
-  from mfjax.study.complexity import load_complexity
-
   report = build_report(study, records, figures_dir, load_complexity(results_root))
   tmp = os.path.join(out_dir, ".REPORT.md.partial")
   with open(tmp, "w") as f:

@@ -17,7 +17,7 @@ import pytest
 
 from mfjax.study import build_report, load_study, study_names
 from mfjax.study.complexity import complexity_table, load_complexity
-from mfjax.study.report import TABLE_MARKER, load_records, refresh_tables, summary_table
+from mfjax.study.report import TABLE_MARKER, load_records, refresh_tables, summary_table, undamaged_scores
 from mfjax.study.spec import STUDIES_DIR
 
 ROOT = os.path.dirname(STUDIES_DIR)
@@ -72,8 +72,8 @@ def test_refreshing_replaces_only_the_marked_tables():
   assert refresh_tables(text, RESULTS) == f"intro\n\n<!-- pretrain patch -->\n{table}\n\nafter\n| an unmarked | table |\n"
   assert refresh_tables(text, RESULTS, only="fusion") == text
   # a complexity table is followed by its line of notes, which is rebuilt with it; what follows is kept
-  table = complexity_table(load_study("main"), load_records(load_study("main"), RESULTS), load_complexity(RESULTS),
-                           "patch")
+  main = load_study("main")
+  table = complexity_table(main, undamaged_scores(main, load_records(main, RESULTS), "patch"), load_complexity(RESULTS))
   assert table.split("\n")[-1].startswith("Measured: ") and table.split("\n")[-2] == ""
   for old in ("| old |\n|---|\n\nMeasured: on another machine.\n", "| old |\n|---|\n"):
     text = f"<!-- main patch complexity -->\n{old}\n- a bullet\n- another\n"

@@ -490,6 +490,7 @@ def _complexity(preset, sizes, batches=(1, 16)):
 
 def test_the_complexity_table_sets_each_rows_network_beside_its_undamaged_score(tmp_path):
   from mfjax.study.complexity import complexity_table
+  from mfjax.study.report import undamaged_scores
 
   study = _study()
   records = _run_all(study, tmp_path, Fakes())
@@ -511,16 +512,16 @@ def test_the_complexity_table_sets_each_rows_network_beside_its_undamaged_score(
   assert "## Complexity" not in build_report(study, records, None, {"paper": complexity["paper"]})["markdown"]
   one_network = _study(rows=[{"name": "expert", "variant": "expert"}, {"name": "maskfuser"},
                              {"name": "ratio90", "pretrain_set": ["train.pretrain_mask_ratio=0.9"]}])
-  assert complexity_table(one_network, records, complexity, "patch") is None
+  assert complexity_table(one_network, undamaged_scores(one_network, records, "patch"), complexity) is None
   # a row trained with model.* overrides is not its variant's network: left out, and named
   changed = _study(rows=[{"name": "expert", "variant": "expert"}, {"name": "maskfuser"},
                          {"name": "transfuser", "variant": "transfuser", "pretrain": False, "set": ["model.mbt_dim=32"]}])
-  table = complexity_table(changed, records, complexity, "patch")
+  table = complexity_table(changed, undamaged_scores(changed, records, "patch"), complexity)
   assert table is None  # one network left: maskfuser's
   wider = _study(rows=[{"name": "expert", "variant": "expert"}, {"name": "maskfuser"},
                        {"name": "transfuser", "variant": "transfuser", "pretrain": False},
                        {"name": "other", "variant": "transfuser", "pretrain": False, "imitation_set": ["model.mbt_dim=32"]}])
-  table = complexity_table(wider, records, complexity, "patch")
+  table = complexity_table(wider, undamaged_scores(wider, records, "patch"), complexity)
   assert "| other |" not in table and "Left out (their networks are not their variants'; `model.*` overrides): other." \
       in table
 
