@@ -208,7 +208,8 @@ def plot_complexity(study: Study, scores: Mapping[str, Score], complexity: Mappi
   fig, axes = plt.subplots(1, 2, figsize=(11.5, 4.2), sharey=True)
   colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
   panels = ((lambda s: s["driving_params"] / 1e6, f"driving network's parameters (M, {study.config} preset)"),
-            (lambda s: 1e3 * batch / s[f"ms_b{batch}"], f"frames per second at batch {batch} (this machine)"))
+            (lambda s: 1e3 * batch / s[f"ms_b{batch}"],
+             f"frames per second at batch {batch} (the benchmark run's machine)"))
   for ax, (x_of, label) in zip(axes, panels):
     for k, r in enumerate(rows):
       x = x_of(r["sizes"][study.config])
