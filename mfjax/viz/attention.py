@@ -24,6 +24,7 @@ semantics the network predicts for that frame.
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Sequence
 
@@ -48,8 +49,10 @@ def encoder_attention(state: dict, config: Config) -> jax.Array:
   return jax.numpy.stack(weights, axis=1)
 
 
-def joint_attention(config: Config, params, inputs, token_keep=None):
-  """One driving forward pass: (attention [B, layers, N, N] of the shared ViT, Predictions)."""
+@functools.lru_cache(maxsize=4)
+def _attention_forward(config: Config):
+  """The jitted driving forward pass that returns the shared ViT's attention, one per config (compiled once per
+  input shape, however many batches go through it)."""
   from mfjax.models import build_model
 
   model = build_model(config)
@@ -59,7 +62,12 @@ def joint_attention(config: Config, params, inputs, token_keep=None):
     (predictions, _), state = model.apply(params, inputs, token_keep=token_keep, mutable=["intermediates"])
     return encoder_attention(state, config), predictions
 
-  return run(params, inputs, token_keep)
+  return run
+
+
+def joint_attention(config: Config, params, inputs, token_keep=None):
+  """One driving forward pass: (attention [B, layers, N, N] of the shared ViT, Predictions)."""
+  return _attention_forward(config)(params, inputs, token_keep)
 
 
 def parse_query(text: str, config: Config) -> tuple[str, int, int]:
