@@ -102,8 +102,8 @@ def _situations(args, config, params, label, suite) -> str:
   import numpy as np
 
   from mfjax.eval.open_loop import build_frame_set, frame_set_cache
-  from mfjax.eval.situations import pick_situations
-  from mfjax.viz.attention import joint_attention, plot_situations
+  from mfjax.eval.situations import pick_situations, situation_scores
+  from mfjax.viz.attention import averaged_attention, camera_share, plot_situations
 
   os.makedirs(args.frames_cache, exist_ok=True)
   frames = build_frame_set(suite, config.world, config, args.frames, verbose=True,
@@ -111,47 +111,46 @@ def _situations(args, config, params, label, suite) -> str:
   picks = pick_situations(frames.labels, config)
   if not picks:
     raise SystemExit(f"none of the {args.frames} frames of {suite.tag} shows a situation of mfjax.eval.situations")
-  index = np.asarray([i for _, i in picks])
-  inputs = jax.tree.map(lambda x: x[index], frames.inputs)
-  attention, predictions = joint_attention(config, params, inputs)
   block = args.layer % config.model.vit_layers
+  attention, predictions = _every_frame(config, params, frames.inputs, block)  # [F, N, N], Predictions [F, ...]
+  index = np.asarray([i for _, i in picks])
+  pick = lambda tree: jax.tree.map(lambda x: np.asarray(x)[index], tree)  # noqa: E731
   expert = np.asarray(frames.labels.waypoints)[index, -1]  # [K, 2] m, vehicle frame
   names = [f"{name}\nframe {i}, route {frames.suite_index[i]}\nexpert ends at ({x:.1f}, {y:.1f}) m"
            for (name, i), (x, y) in zip(picks, expert)]
   title = (f"{label}: shared-ViT block {block}, attention averaged over every query token, "
            f"{len(picks)} frames of {suite.tag}'s open-loop set")
-  path = plot_situations(config, inputs, np.asarray(attention[:, block]), predictions, names, args.out, title)
+  path = plot_situations(config, pick(frames.inputs), attention[index], pick(predictions), names, args.out, title)
   print(f"wrote {path}: " + ", ".join(f"{name} = frame {i}" for name, i in picks))
-  _camera_shares(config, params, frames, block)
-  return path
-
-
-def _camera_shares(config, params, frames, block: int, batch: int = 32) -> None:
-  """Prints, per situation, the camera's share of the attention averaged over every query, over all the frames of
-  the set that show it (a picture is one frame; this is every frame)."""
-  import jax
-  import numpy as np
-
-  from mfjax.encodings import token_grids
-  from mfjax.eval.situations import situation_scores
-  from mfjax.viz.attention import averaged_attention, joint_attention
-
-  (ih, iw), _ = token_grids(config)
-  count = len(frames.suite_index)
-  shares = []
-  for start in range(0, count, batch):
-    index = np.minimum(np.arange(start, start + batch), count - 1)  # the last batch padded: one compile
-    attention, _ = joint_attention(config, params, jax.tree.map(lambda x: x[index], frames.inputs))
-    received = averaged_attention(np.asarray(attention[:, block]))  # [batch, N]
-    shares.append(received[: count - start, : ih * iw].sum(-1))
-  shares = np.concatenate(shares)[:count]  # [N frames]
-  print(f"camera share of the averaged attention, block {block}, over the {count} frames: "
+  # A picture is one frame; this is every frame of the set.
+  shares = camera_share(config, averaged_attention(attention))  # [F]
+  print(f"camera share of the averaged attention, block {block}, over the {len(shares)} frames: "
         f"{100 * shares.mean():.1f} % (std {100 * shares.std(ddof=1):.1f})")
   for name, score in situation_scores(frames.labels, config).items():
     shown = np.isfinite(score)
     if shown.sum() > 1:
       print(f"  {name:16} {shown.sum():4d} frames: {100 * shares[shown].mean():.1f} % (std "
             f"{100 * shares[shown].std(ddof=1):.1f}); the other frames {100 * shares[~shown].mean():.1f} %")
+  return path
+
+
+def _every_frame(config, params, inputs, block: int, batch: int = 32):
+  """(attention [F, N, N] of ViT block `block`, Predictions [F, ...] as numpy) of every frame of `inputs`, in
+  minibatches of `batch` (the last padded with the final frame: one compile)."""
+  import jax
+  import numpy as np
+
+  from mfjax.viz.attention import joint_attention
+
+  count = len(np.asarray(inputs.image))
+  attention, predictions = [], []
+  for start in range(0, count, batch):
+    index = np.minimum(np.arange(start, start + batch), count - 1)
+    keep = slice(0, min(batch, count - start))
+    a, p = joint_attention(config, params, jax.tree.map(lambda x: np.asarray(x)[index], inputs))
+    attention.append(np.asarray(a[:, block])[keep])
+    predictions.append(jax.tree.map(lambda x: np.asarray(x)[keep], p))
+  return np.concatenate(attention), jax.tree.map(lambda *x: np.concatenate(x), *predictions)
 
 
 if __name__ == "__main__":

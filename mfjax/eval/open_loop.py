@@ -69,6 +69,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import json
 import math
 import os
@@ -233,8 +234,6 @@ def frame_set_cache(cache_dir: str, suite: Suite, world: WorldConfig | str, sens
                     num_frames: int) -> str:
   """CACHE_DIR/<suite>_<world>_<N>_<hash of the spec>.npz: where a frame set of seed 0 is kept, so that every
   model whose sensors match (every cell of every study, the attention figure) renders it once."""
-  import hashlib
-
   spec = frame_set_spec(suite, world, _sensors(sensors), num_frames)
   digest = hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:12]
   return os.path.join(cache_dir, f"{suite.name}_{as_world(world).name}_{int(num_frames)}_{digest}.npz")

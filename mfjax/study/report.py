@@ -636,9 +636,9 @@ def build_report(study: Study, records: Sequence[dict], figures_dir: Optional[st
       if forest:
         figures.append(forest)
         lines += [f"![differences from {study.reference}, {mode}](figures/differences_{mode}.png)", ""]
-  mode = complexity_mode(study)
-  scores = undamaged_scores(study, records, mode) if mode else {}
-  table = complexity_table(study, scores, complexity or {}) if mode else None
+  mode = complexity_mode(study) if complexity and study.config in complexity else None
+  scores = undamaged_scores(study, records, mode) if mode else {}  # bootstrapped only where a table can follow
+  table = complexity_table(study, scores, complexity) if mode else None
   if table:
     lines += ['## Complexity (the paper\'s Fig. "pvp")', "",
               f"Each row's driving score at ratio 0 under `{mode}` damage, beside the size and speed of its driving "

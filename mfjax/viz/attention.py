@@ -127,6 +127,12 @@ def averaged_attention(attention: np.ndarray) -> np.ndarray:
   return np.asarray(attention, np.float64).mean(axis=-2)
 
 
+def camera_share(config: Config, received: np.ndarray) -> np.ndarray:
+  """[..., N] attention per key (`averaged_attention`) -> [...]: the share on the image tokens (the first ih * iw)."""
+  (ih, iw), _ = token_grids(config)
+  return np.asarray(received)[..., : ih * iw].sum(-1)
+
+
 def plot_situations(config: Config, inputs, attention: np.ndarray, predictions, names: Sequence[str], path: str,
                     title: str = "") -> str:
   """The paper's attention figure: one row per frame, named by its situation.
@@ -162,7 +168,7 @@ def plot_situations(config: Config, inputs, attention: np.ndarray, predictions, 
     axes[k, 4].imshow(SEMANTIC_COLOURS[semantics[k]], interpolation="nearest")
     x, y = waypoints[k, -1]
     axes[k, 0].set_ylabel(f"{name}\npredicted last waypoint\n({x:.1f}, {y:.1f}) m", fontsize=8)
-    for col, label in enumerate((f"range view: {100 * image_map.sum():.0f} % of the attention",
+    for col, label in enumerate((f"range view: {100 * camera_share(config, received[k]):.0f} % of the attention",
                                  f"LiDAR BEV: {100 * bev_map.sum():.0f} %", "predicted BEV", "predicted depth",
                                  "predicted semantics")):
       axes[k, col].set_title(label, fontsize=8)
