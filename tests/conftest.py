@@ -230,19 +230,9 @@ if _COMPILE_REPORT:
         f.write(json.dumps(row) + "\n")
 
 
-# Python's cyclic garbage collector, tuned for a process that mostly traces JAX programs: tracing allocates
-# millions of short-lived containers, so at CPython's default thresholds (700, 10, 10) the collector runs every
-# 700 net allocations and a full collection rescans every object alive (jax, flax, brax, scipy and matplotlib
-# loaded: about 430,000 of them) every 70,000. After collection the objects that exist then (the imported
-# libraries, the test modules) are frozen out of every later collection (`gc.freeze`) and the young generation
-# collects every 50,000 allocations. It changes when garbage is freed, not what any test computes.
-GC_THRESHOLDS = (50_000, 20, 10)
-
 
 def pytest_collection_finish(session):
-  import gc
+  """After collection (every library and test module imported): the collector's setting (`gc_setting`)."""
+  from gc_setting import tune_collector
 
-  if os.environ.get("MFJAX_TEST_GC", "tuned") == "tuned":
-    gc.collect()
-    gc.freeze()
-    gc.set_threshold(*GC_THRESHOLDS)
+  tune_collector()

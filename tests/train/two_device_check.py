@@ -18,7 +18,6 @@ and rng (`{"params", "rng"}`, written by `tests/train/test_parallel.py` from
   compiles of each program.
 """
 
-import gc
 import json
 import os
 import sys
@@ -99,10 +98,10 @@ def in_loop_check(model, state, step) -> dict:
 
 
 def main(stage: str, steps: int, state_file: str) -> None:
-  if os.environ.get("MFJAX_TEST_GC", "tuned") == "tuned":  # the suite's collector setting (tests/conftest.py)
-    gc.collect()
-    gc.freeze()
-    gc.set_threshold(50_000, 20, 10)
+  sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  from gc_setting import tune_collector
+
+  tune_collector()  # as the suite's processes (tests/gc_setting.py)
   model = config_initialiser(get_config("tiny"))[0]  # the model run_training builds (program config)
   with open(state_file, "rb") as f:
     saved = flax.serialization.msgpack_restore(f.read())
