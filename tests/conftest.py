@@ -230,7 +230,6 @@ if _COMPILE_REPORT:
         f.write(json.dumps(row) + "\n")
 
 
-
 def pytest_collection_finish(session):
   """After collection (every library and test module imported): the collector's setting (`gc_setting`)."""
   from gc_setting import tune_collector
