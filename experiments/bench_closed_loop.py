@@ -33,6 +33,10 @@ cheaper network and the pool together. Its episodes end at other times, so
 `--old chunks` then needs `--old_results FILE:AGENT`, a results.json of
 that model on the same suite, world, ratios and repeats (`experiments.closed_loop`
 writes one), for its chunk count and its own route-seconds.
+`--old_options xla` builds the old mode's programs with XLA's default
+compile options instead of mfjax's (`mfjax.compile_options`: YNNPACK for
+single dots only on CPU), as the loop ran before them, so the speedup then
+includes the options' share.
 `--split` adds `time_split`'s sensors / model (damage, network, controller) / sim split.
 `--world` picks the world preset (default cpu) and `--set` changes its fields
 (`world.*`) and the models' controller (`controller.*`).
@@ -134,6 +138,8 @@ def main(argv=None) -> dict:
   parser.add_argument("--old_checkpoint", default=None, help="another model for the old mode (default: the same one)")
   parser.add_argument("--old_results", default=None,
                       help="FILE:AGENT, that model's results.json entry on these episodes (with --old_checkpoint, chunks)")
+  parser.add_argument("--old_options", choices=("mfjax", "xla"), default="mfjax",
+                      help="compile options of the old mode's programs (xla: XLA's defaults)")
   parser.add_argument("--split", action="store_true", help="also time sensors / model + controller / sim apart")
   parser.add_argument("--decisions", type=int, default=20, help="decisions per timed call of --split")
   parser.add_argument("--trials", type=int, default=3)
@@ -143,6 +149,7 @@ def main(argv=None) -> dict:
   import jax
   import numpy as np
 
+  from mfjax import compile_options
   from mfjax.checkpoints import EMBEDDED_MODEL, load_model
   from mfjax.eval import evaluate, get_suite, model_agent
   from mfjax.configs import Config, evaluation_config
@@ -172,7 +179,8 @@ def main(argv=None) -> dict:
     old_agent = model_agent(old_config, old_params, name=old_label)
   common = dict(chunk_s=args.chunk_s, verbose=not args.quiet)
   print(f"devices {jax.devices()}  suite {suite.tag}  world {world.name}  model {label} ({config.name})  "
-        f"old mode: {old_label}  ratios {ratios} x repeats {args.repeats}", flush=True)
+        f"old mode: {old_label} ({args.old_options} compile options)  ratios {ratios} x repeats {args.repeats}",
+        flush=True)
 
   new = evaluate(agent, suite, ratios, args.repeats, world, slots=slots, **common)
   t = new["timing"]
@@ -182,12 +190,14 @@ def main(argv=None) -> dict:
   old_route_s = float(old_ends.sum())
   old_chunks = math.ceil(float(old_ends.max()) / t["chunk_s"] - 1e-6)
   if args.old == "full":
-    old = evaluate(old_agent, suite, ratios, args.repeats, world, slots=None, **common)
+    with compile_options.choose(args.old_options):
+      old = evaluate(old_agent, suite, ratios, args.repeats, world, slots=None, **common)
     o = old["timing"]
     differ = None if args.old_checkpoint else sum(a != b for a, b in zip(old["routes"], new["routes"]))
   else:
-    old = evaluate(old_agent, suite, ratios, args.repeats, world, slots=None,
-                   max_time_s=args.old_chunks * t["chunk_s"], chunk_s=args.chunk_s, verbose=False)
+    with compile_options.choose(args.old_options):
+      old = evaluate(old_agent, suite, ratios, args.repeats, world, slots=None,
+                     max_time_s=args.old_chunks * t["chunk_s"], chunk_s=args.chunk_s, verbose=False)
     o = dict(old["timing"])
     o["wall_s"] = old_chunks * float(np.median(o["chunk_wall_s"]))
     o["chunks"], o["sim_s"] = old_chunks, old_chunks * t["chunk_s"]

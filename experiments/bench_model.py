@@ -6,6 +6,7 @@
     python -m experiments.bench_model --variants maskfuser transfuser --configs cpu
     python -m experiments.bench_model --variants --configs paper --variant_batches 1
     python -m experiments.bench_model --configs cpu --set model.dtype=bfloat16
+    python -m experiments.bench_model --configs cpu@xla,cpu --batch 48  # XLA's compile options, then mfjax's
     python -m experiments.bench_model --variants --configs cpu,paper --json results/complexity   # commit these
 
 With --variants (none named = all), one table instead, per preset and
@@ -32,6 +33,7 @@ import argparse
 
 import jax
 
+from mfjax import compile_options
 from mfjax.configs import get_config
 from mfjax.models import MaskFuser
 from mfjax.objective import objective
@@ -40,17 +42,25 @@ from mfjax.synthetic import random_batch
 from . import benchmarking, config_flags
 
 
-def bench_preset(name: str, batch: int, repeats: int, peak: float, overrides=()) -> list[dict]:
+def bench_preset(name: str, batch: int, repeats: int, peak: float, overrides=(), options: str = "mfjax") -> list[dict]:
+  """The three cases of one preset, compiled with `options` ('mfjax' or 'xla', `mfjax.compile_options`)."""
+  with compile_options.choose(options):
+    rows = _bench_preset(name, batch, repeats, peak, overrides)
+  return [dict(row, preset=config_flags.spec_label(name, options)) for row in rows]
+
+
+def _bench_preset(name: str, batch: int, repeats: int, peak: float, overrides=()) -> list[dict]:
   config = get_config(name, overrides=overrides)
   model = MaskFuser(config)
   inputs, labels = random_batch(jax.random.key(0), config, batch)
   params = jax.jit(lambda x: model.init({"params": jax.random.key(1), "masking": jax.random.key(2)}, x, 0.75, True))(inputs)
   count = sum(x.size for x in jax.tree.leaves(params))
   rng = jax.random.key(3)
+  jit = compile_options.jit
   cases = {
-      "forward (driving)": jax.jit(lambda p, x: model.apply(p, x)[0]),
-      "fwd+bwd imitation": jax.jit(lambda p, x: jax.grad(lambda q: objective(q, model, x, labels, None)[0])(p)),
-      "fwd+bwd pretrain 75%": jax.jit(lambda p, x: jax.grad(lambda q: objective(q, model, x, labels, rng, 0.75, True)[0])(p)),
+      "forward (driving)": jit(lambda p, x: model.apply(p, x)[0]),
+      "fwd+bwd imitation": jit(lambda p, x: jax.grad(lambda q: objective(q, model, x, labels, None)[0])(p)),
+      "fwd+bwd pretrain 75%": jit(lambda p, x: jax.grad(lambda q: objective(q, model, x, labels, rng, 0.75, True)[0])(p)),
   }
   rows = []
   for case, fn in cases.items():
@@ -155,11 +165,11 @@ def main() -> None:
     return
   peak = benchmarking.matmul_peak_flops()
   print(f"devices: {jax.devices()}  fp32 matmul peak (2048^2, median): {peak / 1e9:.1f} GFLOP/s")
-  print(f"{'preset':7} {'case':22} {'batch':>5} {'params':>8} {'ms (median)':>12} {'GFLOP':>9} {'GFLOP/s':>9} {'of peak':>8}")
-  for name in args.configs.split(","):
+  print(f"{'preset':9} {'case':22} {'batch':>5} {'params':>8} {'ms (median)':>12} {'GFLOP':>9} {'GFLOP/s':>9} {'of peak':>8}")
+  for _, name, options in config_flags.preset_specs(args.configs):
     batch = args.batch or (1 if name == "paper" else 16)
-    for row in bench_preset(name, batch, args.repeats, peak, args.set):
-      print(f"{row['preset']:7} {row['case']:22} {row['batch']:5d} {row['params_m']:7.1f}M {row['ms']:12.1f} "
+    for row in bench_preset(name, batch, args.repeats, peak, args.set, options):
+      print(f"{row['preset']:9} {row['case']:22} {row['batch']:5d} {row['params_m']:7.1f}M {row['ms']:12.1f} "
             f"{row['gflop']:9.2f} {row['gflops_per_s']:9.1f} {100 * row['peak_fraction']:7.1f}%")
 
 

@@ -1,6 +1,7 @@
 """Benchmark (not a test): in-loop training throughput of a preset on this machine.
 
-    python -m experiments.bench_train                  # cpu_2026a and cpu side by side, both stages
+    python -m experiments.bench_train                  # cpu_2026a (XLA's defaults) and cpu side by side, both stages
+    python -m experiments.bench_train --configs cpu_2026a@xla,cpu@xla,cpu   # and cpu without mfjax's compile options
     python -m experiments.bench_train --configs cpu --stages imitation --repeats 5
     python -m experiments.bench_train --configs cpu --world tiny --set rollout.num_envs=8
 
@@ -17,6 +18,11 @@ the same devices. It prints medians of `--repeats` timed calls:
   * rollout frames/s inside the loop (sensors, expert labels, world steps),
     and the share of the iteration the rollout takes.
 
+A preset named `NAME@xla` is compiled with XLA's default options instead of
+mfjax's (`mfjax.compile_options`: YNNPACK for single dots only on CPU), so
+one run times both; `cpu_2026a@xla` is the preset users trained on CPU
+before the `cpu` preset and the options.
+
 With several presets it ends with their train samples/s side by side and
 each one's ratio to the first preset's, stage by stage (all from the same
 run, so the ratios hold while the machine's load stays steady; the
@@ -31,6 +37,7 @@ import json
 import jax
 import jax.numpy as jnp
 
+from mfjax import compile_options
 from mfjax.configs import get_config
 from mfjax.models import build_model
 from mfjax.synthetic import random_batch
@@ -41,7 +48,14 @@ from mfjax.train.rollout import make_rollout
 from . import benchmarking, config_flags
 
 
-def bench_stage(config, stage: str, repeats: int, peak: float, devices=None) -> dict:
+def bench_stage(config, stage: str, repeats: int, peak: float, devices=None, options: str = "mfjax") -> dict:
+  """One (preset, stage) row; its programs are built with `options` ('mfjax' or 'xla', `mfjax.compile_options`)."""
+  with compile_options.choose(options):
+    row = _bench_stage(config, stage, repeats, peak, devices)
+  return {**row, "preset": config_flags.spec_label(config.name, options), "compile_options": options}
+
+
+def _bench_stage(config, stage: str, repeats: int, peak: float, devices=None) -> dict:
   mesh = data_mesh(devices)
   model = build_model(config)
   optimizer = make_optimizer(config.optimizer, config.train.steps)
@@ -91,17 +105,20 @@ def bench_stage(config, stage: str, repeats: int, peak: float, devices=None) -> 
 
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  config_flags.add_configs(parser, "cpu_2026a,cpu", "; ratios are to the first")
+  config_flags.add_configs(parser, "cpu_2026a@xla,cpu", " (NAME@xla: XLA's default compile options); ratios are to the first")
   config_flags.add_world(parser, None, " of every config")
   parser.add_argument("--stages", default="pretrain,imitation")
   parser.add_argument("--repeats", type=int, default=5)
   parser.add_argument("--devices", type=int)
   config_flags.add_set(parser, "rollout.num_envs=8", "overrides of every config")
   args = parser.parse_args(argv)
-  configs = [get_config(name, overrides=args.set, world=args.world) for name in args.configs.split(",")]
+  specs = config_flags.preset_specs(args.configs)
+  configs = [get_config(name, overrides=args.set, world=args.world) for _, name, _ in specs]
+  labels = [label for label, _, _ in specs]  # as the rows name them
   stages = args.stages.split(",")
   peak_before = benchmarking.matmul_peak_flops()
-  rows = [bench_stage(config, stage, args.repeats, peak_before, args.devices) for config in configs for stage in stages]
+  rows = [bench_stage(config, stage, args.repeats, peak_before, args.devices, options)
+          for config, (_, _, options) in zip(configs, specs) for stage in stages]
   peak_after = benchmarking.matmul_peak_flops()
   print(f"fp32 matmul peak: {peak_before / 1e9:.1f} GFLOP/s before, {peak_after / 1e9:.1f} after "
         "(fractions use the first)")
@@ -115,15 +132,14 @@ def main(argv=None) -> None:
           f"{100 * r['update_peak_fraction']:.1f} % | {100 * r['loop_peak_fraction']:.1f} % | "
           f"{r['rollout_frames_per_s']:.0f} | {100 * share:.0f} % |")
   if len(configs) > 1:
-    base = {r["stage"]: r["train_samples_per_s"] for r in rows if r["preset"] == configs[0].name}
-    print(f"\ntrain samples/s side by side (median of {args.repeats} iterations each; ratio to {configs[0].name}):")
-    print("| stage | " + " | ".join(c.name for c in configs) + " | " +
-          " | ".join(f"{c.name} / {configs[0].name}" for c in configs[1:]) + " |")
+    base = {r["stage"]: r["train_samples_per_s"] for r in rows if r["preset"] == labels[0]}
+    print(f"\ntrain samples/s side by side (median of {args.repeats} iterations each; ratio to {labels[0]}):")
+    print("| stage | " + " | ".join(labels) + " | " + " | ".join(f"{label} / {labels[0]}" for label in labels[1:]) + " |")
     print("|---" * (2 * len(configs)) + "|")
     for stage in stages:
       rate = {r["preset"]: r["train_samples_per_s"] for r in rows if r["stage"] == stage}
-      print(f"| {stage} | " + " | ".join(f"{rate[c.name]:.2f}" for c in configs) + " | " +
-            " | ".join(f"{rate[c.name] / base[stage]:.1f}x" for c in configs[1:]) + " |")
+      print(f"| {stage} | " + " | ".join(f"{rate[label]:.2f}" for label in labels) + " | " +
+            " | ".join(f"{rate[label] / base[stage]:.1f}x" for label in labels[1:]) + " |")
   print(json.dumps({"peak_gflops": [peak_before / 1e9, peak_after / 1e9], "rows": rows}))
 
 

@@ -1,7 +1,9 @@
 """The config flags every entry point shares, so that each means the same thing in every command.
 
   --config NAME         a `Config` preset (`mfjax.configs.PRESETS`: paper, cpu, cpu_2026a, tiny)
-  --configs A,B         several `Config` presets (benchmarks that compare them)
+  --configs A,B         several `Config` presets (benchmarks that compare them); in the speed benchmarks
+                        NAME@xla compiles NAME's programs with XLA's default options instead of mfjax's
+                        (`mfjax.compile_options`), so one run times both
   --world NAME          a world preset (`mfjax.configs.WORLD_PRESETS`: paper, cpu, tiny) replacing the config's
                         `world` section
   --checkpoint PATH     a training run directory or an exported model (default: the embedded cpu model);
@@ -28,6 +30,25 @@ def add_config(parser: argparse.ArgumentParser, default: str, what: str = "") ->
 
 def add_configs(parser: argparse.ArgumentParser, default: str, what: str = "") -> None:
   parser.add_argument("--configs", default=default, help=f"comma-separated config presets{what} (default {default})")
+
+
+def preset_specs(text: str) -> list[tuple[str, str, str]]:
+  """--configs 'A,B@xla' -> [(label, preset, compile options ('mfjax' unless named after '@'))]."""
+  from mfjax.compile_options import CHOICES
+
+  specs = []
+  for spec in text.split(","):
+    name, _, options = spec.partition("@")
+    options = options or "mfjax"
+    if options not in CHOICES:
+      raise SystemExit(f"--configs {spec}: the compile options after '@' must be one of {CHOICES}")
+    specs.append((spec_label(name, options), name, options))
+  return specs
+
+
+def spec_label(name: str, options: str) -> str:
+  """How a benchmark row names a preset built with `options`: NAME, or NAME@xla."""
+  return name if options == "mfjax" else f"{name}@{options}"
 
 
 def add_world(parser: argparse.ArgumentParser, default: Optional[str], what: str = "") -> None:

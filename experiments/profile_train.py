@@ -4,6 +4,7 @@
     python -m experiments.profile_train --configs cpu_2026a,cpu --batch 16,64
     python -m experiments.profile_train --configs cpu --batch 64 --top 20 --keep_trace /tmp/prof
     python -m experiments.profile_train --from_trace /tmp/prof/cpu_b64_imitation --top 20   # no compile
+    python -m experiments.profile_train --configs cpu@xla,cpu --batch 64 --stages imitation   # XLA's compile options too
 
 For each (preset, batch, stage) it compiles, on one device, the update that
 the training loop runs (`mfjax.train.make_update_fn` under `parallel_update`,
@@ -38,6 +39,7 @@ import tempfile
 
 import jax
 
+from mfjax import compile_options
 from mfjax.configs import get_config
 from mfjax.models import build_model
 from mfjax.synthetic import random_batch
@@ -183,7 +185,7 @@ def part_table(rows: list[dict]) -> dict[str, dict]:
 
 
 def profile(config_name: str, batch: int, stage: str, repeats: int, overrides,
-            keep_trace: str = "") -> tuple[dict, list[dict]]:
+            keep_trace: str = "", label: str = "") -> tuple[dict, list[dict]]:
   """One (preset, batch, stage): its row (update ms, samples/s, FLOPs, kernels, ms per part) and `kernel_rows`."""
   config = get_config(config_name, overrides=(*overrides, f"train.batch_size={batch}"))
   model = build_model(config)
@@ -196,7 +198,7 @@ def profile(config_name: str, batch: int, stage: str, repeats: int, overrides,
   text = compiled.as_text()
   seconds = benchmarking.median(benchmarking.time_calls(compiled, state, inputs, labels, repeats=repeats))
   with tempfile.TemporaryDirectory() as scratch:
-    trace_dir = os.path.join(keep_trace, f"{config_name}_b{batch}_{stage}") if keep_trace else scratch
+    trace_dir = os.path.join(keep_trace, f"{label or config_name}_b{batch}_{stage}") if keep_trace else scratch
     if keep_trace:
       os.makedirs(trace_dir, exist_ok=True)
       with open(os.path.join(trace_dir, "update.hlo"), "w") as f:
@@ -207,7 +209,7 @@ def profile(config_name: str, batch: int, stage: str, repeats: int, overrides,
     kernels = hlo_kernels(text)
     rows = kernel_rows(text, kernels, traced_kernel_us(trace_dir, kernels), repeats)
     parts = part_table(rows)
-    row = {"preset": config_name, "batch": batch, "stage": stage, "repeats": repeats, "update_ms": 1e3 * seconds,
+    row = {"preset": label or config_name, "batch": batch, "stage": stage, "repeats": repeats, "update_ms": 1e3 * seconds,
            "samples_per_s": batch / seconds, "gflop": flops / 1e9, "gflops_per_s": flops / seconds / 1e9,
            "kernels": len(rows), "traced_ms": sum(p["ms"] for p in parts.values()), "parts": parts}
     if keep_trace:
@@ -264,10 +266,11 @@ def main(argv=None) -> None:
   peak = benchmarking.matmul_peak_flops()
   print(f"fp32 matmul peak in this run: {peak / 1e9:.1f} GFLOP/s")
   rows = []
-  for name in args.configs.split(","):
+  for label, name, options in config_flags.preset_specs(args.configs):
     for batch in (int(b) for b in args.batch.split(",")):
       for stage in args.stages.split(","):
-        row, kernels = profile(name, batch, stage, args.repeats, args.set, args.keep_trace)
+        with compile_options.choose(options):
+          row, kernels = profile(name, batch, stage, args.repeats, args.set, args.keep_trace, label)
         rows.append(row)
         print_row(row, peak)
         if args.top:

@@ -40,7 +40,8 @@ rendering inside env.step would cost twice as much.
 One decision = sensors (if the agent uses them), one batched `agent.act`
 (`mfjax.agents.core`'s interface), then `agent.decision_frames` frames of
 `env.step` (vmapped) with its actions. The body is a `lax.scan` over `chunk` decisions, jitted once per
-(agent, world, chunk, recorded slots) and cached. Every route ends by its
+(agent, world, chunk, recorded slots) with mfjax's compile options
+(`mfjax.compile_options`) and cached. Every route ends by its
 timeout (0.8 s/m * counted length + 5 s), so the loop terminates.
 
 Per route (`routes` in the result, in episode order), with the leaderboard
@@ -81,6 +82,7 @@ import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import State
 
+from mfjax import compile_options
 from mfjax.eval import metrics as metrics_lib
 from mfjax.eval.sensing import make_route_sensor_fn
 from mfjax.eval.suites import Suite
@@ -175,12 +177,12 @@ class Loop:
     self.record, self.record_every = tuple(record), record_every
     self.env = eval_env(world, agent.uses_expert)
     self.sensor_fn = (make_route_sensor_fn(SensorConfig(agent.model_config), world) if agent.uses_sensors else None)
-    self.reset = jax.jit(self._reset)
-    self.refill = jax.jit(self._refill, static_argnames="initial_state_fn")
-    self.observe = jax.jit(self._observe)
-    self.act = jax.jit(self._act)
-    self.step = jax.jit(self._step)
-    self.run = jax.jit(self._run)
+    self.reset = compile_options.jit(self._reset)
+    self.refill = compile_options.jit(self._refill, static_argnames="initial_state_fn")
+    self.observe = compile_options.jit(self._observe)
+    self.act = compile_options.jit(self._act)
+    self.step = compile_options.jit(self._step)
+    self.run = compile_options.jit(self._run)
     self._executables: dict = {}
 
   def compiled(self, params, carry: LoopCarry):
@@ -258,9 +260,14 @@ class Loop:
     return jax.lax.scan(block, carry, None, length=self.chunk // self.record_every)
 
 
-@functools.lru_cache(maxsize=16)
 def get_loop(agent, world: WorldConfig, chunk: int, record: tuple[int, ...] = (), record_every: int = 1) -> Loop:
-  """The cached `Loop` (the agent's params are not part of the key)."""
+  """The cached `Loop` (the agent's params are not part of the key; the compile options in force are)."""
+  return _cached_loop(agent, world, chunk, tuple(record), record_every, compile_options.key())
+
+
+@functools.lru_cache(maxsize=16)
+def _cached_loop(agent, world: WorldConfig, chunk: int, record: tuple[int, ...], record_every: int, options: tuple) -> Loop:
+  del options  # a key only: Loop reads the options in force when it builds its programs
   return Loop(agent, world, chunk, record, record_every)
 
 

@@ -124,8 +124,10 @@ def read_record(path: str) -> dict:
 
 
 def provenance() -> dict:
-  """Versions, git commit and machine of this process (where a record's numbers came from)."""
+  """Versions, git commit, machine and compile options of this process (where a record's numbers came from)."""
   import jax
+
+  from mfjax import compile_options
 
   versions = {}
   for name in ("mfjax", "jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "numpy", "brax"):
@@ -153,6 +155,8 @@ def provenance() -> dict:
   return {"versions": versions, "git_commit": git("rev-parse", "HEAD"), "git_dirty": bool(status) if status is not None else None,
           "machine": {"host": platform.node(), "cpu": cpu, "cpu_count": os.cpu_count(), "platform": device.platform,
                       "device": device.device_kind, "num_devices": jax.device_count()},
+          # What the programs were compiled with (float rounding, not results' meaning, depends on them).
+          "compile_options": compile_options.compiler_options(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
           "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
 
 

@@ -49,6 +49,7 @@ import jax
 import jax.numpy as jnp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from mfjax import compile_options
 from mfjax.agents import ModelDriver
 from mfjax.configs import Config
 from mfjax.sensors import SensorConfig, augment, to_model_batch
@@ -249,7 +250,7 @@ class DrivingWorld:
     named.__name__ = named.__qualname__ = "sample_iteration_batch"  # what jax.log_compiles reports
     shardings = self.loop_shardings(abstract_loop, mesh)
     replicated = NamedSharding(mesh, P())
-    sampler = jax.jit(named, in_shardings=(shardings.buffer, replicated),
+    sampler = compile_options.jit(named, in_shardings=(shardings.buffer, replicated),
                       out_shardings=(NamedSharding(mesh, P(DATA_AXIS)), replicated))
     return LoopPrograms(collect=self._jit_loop_fn(collect, "collect_frames", mesh, abstract_loop), sample=sampler,
                         step=step, updates_per_iteration=rollout.updates_per_iteration)
@@ -266,7 +267,7 @@ class DrivingWorld:
     named = lambda loop: mapped(loop)  # noqa: E731
     named.__name__ = named.__qualname__ = name  # what jax.log_compiles reports
     shardings = self.loop_shardings(abstract_loop, mesh)
-    return jax.jit(named, in_shardings=(shardings,), out_shardings=(shardings, NamedSharding(mesh, P())),
+    return compile_options.jit(named, in_shardings=(shardings,), out_shardings=(shardings, NamedSharding(mesh, P())),
                    donate_argnums=0)
 
 

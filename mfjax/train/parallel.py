@@ -16,6 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from mfjax import compile_options
+
 DATA_AXIS = "data"
 
 
@@ -80,8 +82,10 @@ def parallel_update(
   leading.
   The sample ids (global positions in the batch) are generated inside.
 
-  'shard_map' jits `jax.shard_map` over the mesh; 'pmap' reshapes the batch
-  to [devices, per_device, ...] and uses `jax.pmap` over the same devices.
+  'shard_map' jits `jax.shard_map` over the mesh, with mfjax's compile
+  options (`mfjax.compile_options`); 'pmap' reshapes the batch to
+  [devices, per_device, ...] and uses `jax.pmap` over the same devices
+  (which takes no compile options: XLA's defaults).
   """
   num_devices = mesh.devices.size
 
@@ -94,12 +98,11 @@ def parallel_update(
         check_vma=False,
     )
 
-    @jax.jit
     def step(state, inputs, labels):
       batch = jax.tree.leaves(inputs)[0].shape[0]
       return mapped(state, inputs, labels, jnp.arange(batch, dtype=jnp.int32))
 
-    return step
+    return compile_options.jit(step)
 
   if mode == "pmap":
     pmapped = jax.pmap(update, axis_name=DATA_AXIS, devices=list(mesh.devices.flat), in_axes=(None, 0, 0, 0), out_axes=(None, None))

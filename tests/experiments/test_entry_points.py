@@ -136,6 +136,15 @@ def test_the_config_flags_mean_the_same_in_every_entry_point(help_outputs):
   assert len(building) >= 18 and all("--set" in help_outputs[m]["stdout"] for m in building), building
 
 
+def test_preset_specs_name_the_compile_options():
+  from experiments.config_flags import preset_specs
+
+  assert preset_specs("cpu_2026a@xla,cpu,cpu@mfjax") == [("cpu_2026a@xla", "cpu_2026a", "xla"), ("cpu", "cpu", "mfjax"),
+                                                          ("cpu", "cpu", "mfjax")]
+  with pytest.raises(SystemExit, match="cpu@fast: the compile options after '@' must be one of"):
+    preset_specs("tiny,cpu@fast")
+
+
 def test_the_compile_report_sums_its_rows_and_refuses_a_broken_line(tmp_path):
   from experiments.suite_report import format_programs, format_report, read_report
 
