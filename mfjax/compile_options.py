@@ -5,20 +5,20 @@
 
 XLA CPU hands dots, convolutions, elementwise chains and reductions to the
 YNNPACK library by default (`xla_cpu_experimental_ynn_fusion_type`). At
-mfjax's CPU presets its elementwise and reduction fusions are slow (the
-GroupNorm and LayerNorm sums, and a materialised broadcast feeding each
-fused dot + bias), so the training update, the in-loop collect and sample
-programs and the closed-loop programs are compiled with YNNPACK for single
-dots only (`LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT`); XLA's own emitters do
-the rest. It changes which kernels run, not what they compute (float
-rounding aside). Measured in BUILD_NOTES ("XLA CPU's YNNPACK fusions").
+mfjax's CPU presets many of those kernels are slow (the trunks'
+convolution weight gradients, the normalisation sums), so the training
+update, the in-loop collect and sample programs and the closed-loop
+programs are compiled with YNNPACK for single dots only
+(`LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT`); XLA's own emitters do the rest. It
+changes which kernels run, not what they compute (float rounding aside).
+Measured in BUILD_NOTES ("XLA CPU's YNNPACK fusions").
 
 The options are XLA CPU's: on any other backend `compiler_options()` is
 None. They are not applied either when `XLA_FLAGS` already sets
 `xla_cpu_experimental_ynn_fusion_type` (that choice wins), or when the
 environment variable `MFJAX_XLA_OPTIONS=xla` asks for XLA's defaults
-(the test suite does: its -O0 programs compile about 10 % slower with the
-option, and compiling is a third of the suite's time). Both are read when
+(the test suite does: its -O0 programs compile slower with the option, and
+compiling is a third of the suite's time). Both are read when
 a program is built (`jit`), not when it runs; `choose('xla')` (a context
 manager) overrides them for the programs built inside it, so a benchmark
 can time both settings in one process.
