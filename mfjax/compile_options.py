@@ -34,11 +34,9 @@ from typing import Any, Optional
 import jax
 
 ENV_VAR = "MFJAX_XLA_OPTIONS"  # "xla": XLA's defaults; unset or "mfjax": the options below on CPU
+CHOICES = ("mfjax", "xla")
 YNN_FLAG = "xla_cpu_experimental_ynn_fusion_type"
 CPU_OPTIONS: dict[str, str] = {YNN_FLAG: "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
-
-
-CHOICES = ("mfjax", "xla")
 _CHOSEN: list[str] = []  # the innermost `choose` block's choice last
 
 
