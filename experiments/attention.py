@@ -103,7 +103,7 @@ def _situations(args, config, params, label, suite) -> str:
 
   from mfjax.eval.open_loop import build_frame_set, frame_set_cache
   from mfjax.eval.situations import pick_situations, situation_scores
-  from mfjax.viz.attention import averaged_attention, camera_share, plot_situations
+  from mfjax.viz.attention import averaged_attention, camera_share, frame_set_attention, plot_situations
 
   os.makedirs(args.frames_cache, exist_ok=True)
   frames = build_frame_set(suite, config.world, config, args.frames, verbose=True,
@@ -112,7 +112,7 @@ def _situations(args, config, params, label, suite) -> str:
   if not picks:
     raise SystemExit(f"none of the {args.frames} frames of {suite.tag} shows a situation of mfjax.eval.situations")
   block = args.layer % config.model.vit_layers
-  attention, predictions = _every_frame(config, params, frames.inputs, block)  # [F, N, N], Predictions [F, ...]
+  attention, predictions = frame_set_attention(config, params, frames.inputs, block)  # [F, N, N], Predictions [F, ...]
   index = np.asarray([i for _, i in picks])
   pick = lambda tree: jax.tree.map(lambda x: np.asarray(x)[index], tree)  # noqa: E731
   expert = np.asarray(frames.labels.waypoints)[index, -1]  # [K, 2] m, vehicle frame
@@ -132,25 +132,6 @@ def _situations(args, config, params, label, suite) -> str:
       print(f"  {name:16} {shown.sum():4d} frames: {100 * shares[shown].mean():.1f} % (std "
             f"{100 * shares[shown].std(ddof=1):.1f}); the other frames {100 * shares[~shown].mean():.1f} %")
   return path
-
-
-def _every_frame(config, params, inputs, block: int, batch: int = 32):
-  """(attention [F, N, N] of ViT block `block`, Predictions [F, ...] as numpy) of every frame of `inputs`, in
-  minibatches of `batch` (the last padded with the final frame: one compile)."""
-  import jax
-  import numpy as np
-
-  from mfjax.viz.attention import joint_attention
-
-  count = len(np.asarray(inputs.image))
-  attention, predictions = [], []
-  for start in range(0, count, batch):
-    index = np.minimum(np.arange(start, start + batch), count - 1)
-    keep = slice(0, min(batch, count - start))
-    a, p = joint_attention(config, params, jax.tree.map(lambda x: np.asarray(x)[index], inputs))
-    attention.append(np.asarray(a[:, block])[keep])
-    predictions.append(jax.tree.map(lambda x: np.asarray(x)[keep], p))
-  return np.concatenate(attention), jax.tree.map(lambda *x: np.concatenate(x), *predictions)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """Joint-token attention maps of the shared ViT, re-projected onto the range view and the BEV (paper's figure).
 
     attention, predictions = joint_attention(config, params, inputs)     # [B, layers, N, N], head-averaged
+    attention, predictions = frame_set_attention(config, params, frames.inputs, block=-1)  # [F, N, N], any F
     plot_attention(config, image, lidar_bev, attention[0, -1], queries, "attention.png")
     plot_situations(config, inputs, attention[:, -1], predictions, names, "situations.png")  # the paper's figure
 
@@ -68,6 +69,21 @@ def _attention_forward(config: Config):
 def joint_attention(config: Config, params, inputs, token_keep=None):
   """One driving forward pass: (attention [B, layers, N, N] of the shared ViT, Predictions)."""
   return _attention_forward(config)(params, inputs, token_keep)
+
+
+def frame_set_attention(config: Config, params, inputs, block: int, batch: int = 32):
+  """`joint_attention` over a frame set of any length F: (attention [F, N, N] of ViT block `block`, Predictions
+  [F, ...]), as numpy. Runs minibatches of `batch`, the last padded with the final frame, so every call has one
+  shape (one compile)."""
+  count = len(np.asarray(inputs.image))
+  attention, predictions = [], []
+  for start in range(0, count, batch):
+    index = np.minimum(np.arange(start, start + batch), count - 1)
+    keep = slice(0, min(batch, count - start))
+    a, p = joint_attention(config, params, jax.tree.map(lambda x: np.asarray(x)[index], inputs))
+    attention.append(np.asarray(a[:, block])[keep])
+    predictions.append(jax.tree.map(lambda x: np.asarray(x)[keep], p))
+  return np.concatenate(attention), jax.tree.map(lambda *x: np.concatenate(x), *predictions)
 
 
 def parse_query(text: str, config: Config) -> tuple[str, int, int]:

@@ -28,7 +28,8 @@ def token_model(tiny_state):
 
 def test_test_time_token_masking_is_mae_masking_and_its_attention_is_sown(token_model, tmp_path):
   """token_keep (traced count, every token encoded, attention to visible keys) = MAE's removal at a static ratio."""
-  from mfjax.viz.attention import averaged_attention, default_queries, joint_attention, plot_attention, plot_situations
+  from mfjax.viz.attention import (averaged_attention, default_queries, frame_set_attention, joint_attention,
+                                   plot_attention, plot_situations)
 
   config, inputs, params = token_model
   model = build_model(config)
@@ -58,6 +59,12 @@ def test_test_time_token_masking_is_mae_masking_and_its_attention_is_sown(token_
   path = plot_situations(config, inputs, attention[:, -1], predictions, ["red light", "straight"],
                          str(tmp_path / "situations.png"), "title")
   assert (tmp_path / "situations.png").stat().st_size > 10_000
+  # A frame set of any length in minibatches of 2 (the last padded; the program above, so no compile): frames 0, 1, 0.
+  frames = jax.tree.map(lambda x: np.concatenate([np.asarray(x), np.asarray(x)[:1]]), inputs)
+  full, full_predictions = joint_attention(config, params, inputs)
+  chunked, chunked_predictions = frame_set_attention(config, params, frames, block=-1, batch=2)
+  np.testing.assert_array_equal(chunked, np.asarray(full)[[0, 1, 0], -1])
+  np.testing.assert_array_equal(chunked_predictions.waypoints, np.asarray(full_predictions.waypoints)[[0, 1, 0]])
 
 
 def test_agent_token_damage_keeps_the_ratios_count_per_route(token_model):
