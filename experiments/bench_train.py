@@ -105,7 +105,8 @@ def _bench_stage(config, stage: str, repeats: int, peak: float, devices=None) ->
 
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  config_flags.add_configs(parser, "cpu_2026a@xla,cpu", " (NAME@xla: XLA's default compile options); ratios are to the first")
+  config_flags.add_configs(parser, "cpu_2026a@xla,cpu",
+                           " (NAME@xla: XLA's default compile options); ratios are to the first")
   config_flags.add_world(parser, None, " of every config")
   parser.add_argument("--stages", default="pretrain,imitation")
   parser.add_argument("--repeats", type=int, default=5)
@@ -134,7 +135,8 @@ def main(argv=None) -> None:
   if len(configs) > 1:
     base = {r["stage"]: r["train_samples_per_s"] for r in rows if r["preset"] == labels[0]}
     print(f"\ntrain samples/s side by side (median of {args.repeats} iterations each; ratio to {labels[0]}):")
-    print("| stage | " + " | ".join(labels) + " | " + " | ".join(f"{label} / {labels[0]}" for label in labels[1:]) + " |")
+    print("| stage | " + " | ".join(labels) + " | "
+          + " | ".join(f"{label} / {labels[0]}" for label in labels[1:]) + " |")
     print("|---" * (2 * len(configs)) + "|")
     for stage in stages:
       rate = {r["preset"]: r["train_samples_per_s"] for r in rows if r["stage"] == stage}

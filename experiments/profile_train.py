@@ -209,7 +209,8 @@ def profile(config_name: str, batch: int, stage: str, repeats: int, overrides,
     kernels = hlo_kernels(text)
     rows = kernel_rows(text, kernels, traced_kernel_us(trace_dir, kernels), repeats)
     parts = part_table(rows)
-    row = {"preset": label or config_name, "batch": batch, "stage": stage, "repeats": repeats, "update_ms": 1e3 * seconds,
+    row = {"preset": label or config_name, "batch": batch, "stage": stage, "repeats": repeats,
+           "update_ms": 1e3 * seconds,
            "samples_per_s": batch / seconds, "gflop": flops / 1e9, "gflops_per_s": flops / seconds / 1e9,
            "kernels": len(rows), "traced_ms": sum(p["ms"] for p in parts.values()), "parts": parts}
     if keep_trace:

@@ -32,8 +32,8 @@ TEST_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false --xla_backend_optimizatio
 os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
 # mfjax compiles its training and closed-loop programs with XLA CPU's YNNPACK limited to single dots
 # (`mfjax.compile_options`): faster at XLA's -O3, but the tiny update compiles slower with it at the tests' -O0
-# (BUILD_NOTES "XLA CPU's YNNPACK fusions"), and compiling is a third of the suite. So the suite, its workers and subprocesses keep XLA's defaults;
-# tests/test_compile_options.py checks the options themselves.
+# (BUILD_NOTES "XLA CPU's YNNPACK fusions"), and compiling is a third of the suite. So the suite, its workers
+# and subprocesses keep XLA's defaults; tests/test_compile_options.py checks the options themselves.
 os.environ["MFJAX_XLA_OPTIONS"] = "xla"
 
 import jax  # noqa: E402

@@ -266,7 +266,8 @@ def get_loop(agent, world: WorldConfig, chunk: int, record: tuple[int, ...] = ()
 
 
 @functools.lru_cache(maxsize=16)
-def _cached_loop(agent, world: WorldConfig, chunk: int, record: tuple[int, ...], record_every: int, options: tuple) -> Loop:
+def _cached_loop(agent, world: WorldConfig, chunk: int, record: tuple[int, ...], record_every: int,
+                 options: tuple) -> Loop:
   del options  # a key only: Loop reads the options in force when it builds its programs
   return Loop(agent, world, chunk, record, record_every)
 
