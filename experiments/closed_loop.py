@@ -23,7 +23,8 @@ Each mode is one evaluation of the model at every --mask_ratios ratio; its rows 
 Writes results.json, results.md (DS / RC / IS and infractions per km per mask
 ratio, mean +- std over repeats) and GIFs into --out_dir (default
 runs/closed_loop/<suite>_<timestamp>); an existing results.json is never
-overwritten. See mfjax/eval/README.md.
+overwritten. Compiled programs are kept for later runs in runs/jax_cache
+(--compile_cache DIR, or off; mfjax.compile_cache). See mfjax/eval/README.md.
 """
 
 from __future__ import annotations
@@ -89,7 +90,11 @@ def main(argv=None) -> dict:
   parser.add_argument("--out_dir", default=None)
   parser.add_argument("--gif_routes", type=_ints, default=[0], help="suite route indices to render as GIFs (default 0; \"\" for none)")
   parser.add_argument("--quiet", action="store_true")
+  config_flags.add_compile_cache(parser)
   args = parser.parse_args(argv)
+  from mfjax import compile_cache
+
+  compile_cache.enable(args.compile_cache)
 
   from mfjax.checkpoints import EMBEDDED_MODEL, load_model
   from mfjax.configs import Config, evaluation_config

@@ -11,6 +11,8 @@
   --set FIELD=VALUE ... dotted overrides of any config field, the world and controller included
                         (`world.traffic.num_vehicles=8`, `controller.turn_kp=1.0`); commands that load a
                         trained model accept only `world.*` and `controller.*`
+  --compile_cache DIR   the commands that train or drive: where compiled programs are kept between runs
+                        (`mfjax.compile_cache`; default runs/jax_cache, or $MFJAX_COMPILE_CACHE); `off` for none
 
 No command defines `--preset`: a world preset is `--world`, a config preset `--config`.
 """
@@ -62,6 +64,13 @@ def add_world(parser: argparse.ArgumentParser, default: Optional[str], what: str
 def add_set(parser: argparse.ArgumentParser, example: str = "world.traffic.num_vehicles=8",
             what: str = "dotted config overrides") -> None:
   parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help=f"{what}, e.g. {example}")
+
+
+def add_compile_cache(parser: argparse.ArgumentParser) -> None:
+  """--compile_cache: the directory of compiled programs kept between runs (`mfjax.compile_cache.enable`)."""
+  parser.add_argument("--compile_cache", default=None, metavar="DIR",
+                      help="keep compiled programs in DIR and reuse them in later runs (default runs/jax_cache, or "
+                           "$MFJAX_COMPILE_CACHE); 'off' for none")
 
 
 def add_checkpoint(parser: argparse.ArgumentParser) -> None:

@@ -23,6 +23,7 @@ import argparse
 
 import numpy as np
 
+from mfjax import compile_cache
 from mfjax.configs import Config, evaluation_config
 from mfjax.eval import ExpertAgent, Suite, evaluate
 
@@ -61,7 +62,9 @@ def main(argv=None) -> dict:
   parser.add_argument("--routes", type=int, default=6, help="longest routes per held-out town")
   parser.add_argument("--seed", type=int, default=0, help="scenario keys (traffic and light phases)")
   parser.add_argument("--quiet", action="store_true")
+  config_flags.add_compile_cache(parser)
   args = parser.parse_args(argv)
+  compile_cache.enable(args.compile_cache)
   world = evaluation_config(Config(), args.world, args.set, sections=("world",)).world
   result = evaluate(ExpertAgent(), expert_suite(args.routes, args.seed), world=world, verbose=not args.quiet)
   for r in result["routes"]:

@@ -66,11 +66,13 @@ def main(argv=None) -> dict:
   parser.add_argument("--cache", default=None, help="frame-set .npz: read when present (checksum verified), else written")
   parser.add_argument("--out", default=None, help="results JSON (default runs/open_loop/<suite>_<timestamp>.json)")
   parser.add_argument("--quiet", action="store_true")
+  config_flags.add_compile_cache(parser)
   args = parser.parse_args(argv)
   out = args.out or os.path.join("runs", "open_loop", f"{args.suite}_{time.strftime('%Y%m%d_%H%M%S')}.json")
   if os.path.exists(out):
     raise FileExistsError(f"{out} exists; the open-loop results are never overwritten (choose another --out)")
 
+  from mfjax import compile_cache
   from mfjax.checkpoints import EMBEDDED_MODEL, load_model
   from mfjax.eval.agents import ModelAgent
   from mfjax.eval.open_loop import build_frame_set, open_loop_metrics
@@ -78,6 +80,7 @@ def main(argv=None) -> dict:
 
   from mfjax.configs import evaluation_config
 
+  compile_cache.enable(args.compile_cache)
   config, params, label = load_model(args.checkpoint or EMBEDDED_MODEL, args.step)
   world = evaluation_config(config, args.world, args.set, sections=("world",)).world
   for damage in args.damage:

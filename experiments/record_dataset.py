@@ -22,6 +22,7 @@ import time
 import jax
 import numpy as np
 
+from mfjax import compile_cache
 from mfjax.configs import get_config
 from mfjax.train.dataset import write_shard
 from mfjax.train.driving import DrivingWorld
@@ -63,10 +64,12 @@ def main(argv=None) -> None:
   parser.add_argument("--shard_frames", type=int, default=512)
   parser.add_argument("--out", required=True, help="dataset directory (created; never overwritten)")
   parser.add_argument("--seed", type=int, default=0)
+  config_flags.add_compile_cache(parser)
   args = parser.parse_args(argv)
   config = get_config(args.config, overrides=args.set, world=args.world)
   if args.frames <= 0 or args.shard_frames <= 0:
     parser.error("--frames and --shard_frames must be > 0")
+  compile_cache.enable(args.compile_cache)
   paths = record(config, args.frames, args.shard_frames, args.out, args.seed)
   print(f"wrote {len(paths)} shards to {args.out}")
 

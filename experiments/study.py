@@ -26,6 +26,8 @@ import argparse
 import sys
 import time
 
+from . import config_flags
+
 
 def _names(text: str) -> list[str]:
   return [x.strip() for x in text.split(",") if x.strip()]
@@ -49,6 +51,7 @@ def main(argv=None) -> int:
   parser.add_argument("--runs_root", default="runs/study", help="where cells train (default runs/study)")
   parser.add_argument("--results_root", default="results", help="where cell records go (default results)")
   parser.add_argument("--progress", action="store_true", help="training progress bars")
+  config_flags.add_compile_cache(parser)
   args = parser.parse_args(argv)
 
   from mfjax.study import load_study, record_path, study_names
@@ -106,8 +109,10 @@ def main(argv=None) -> int:
         print(f"  {stage}: --config {study.config} --variant {cell.row.variant} --set "
               + " ".join(study.overrides(cell.row, stage, cell.seed)) + source)
     return 0
+  from mfjax import compile_cache
   from mfjax.study import run_cell
 
+  compile_cache.enable(args.compile_cache)  # the cells of a row, and resumed sessions, compile the same programs
   for cell in cells:
     start = time.perf_counter()
     run_cell(study, cell, args.runs_root, args.results_root, progress=args.progress,

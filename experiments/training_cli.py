@@ -29,7 +29,7 @@ import os
 from collections.abc import Callable
 from typing import Optional, Sequence
 
-from mfjax import errors
+from mfjax import compile_cache, errors
 from mfjax.configs import VARIANTS, get_config
 from mfjax.train.step import Stage
 
@@ -66,6 +66,7 @@ def build_parser(stage: Stage, prog: Optional[str] = None) -> argparse.ArgumentP
   parser.add_argument("--dataset", help="train on recorded shards in this directory instead of in-loop rollouts")
   parser.add_argument("--devices", type=_positive_int, help="devices on the 'data' axis (default all)")
   parser.add_argument("--no_progress", action="store_true", help="no progress bar")
+  config_flags.add_compile_cache(parser)
   return parser
 
 
@@ -76,6 +77,7 @@ def main(stage: Stage, argv: Optional[Sequence[str]] = None, prog: Optional[str]
 
   args = build_parser(stage, prog).parse_args(argv)
   maybe_initialize_distributed()
+  compile_cache.enable(args.compile_cache)
   overrides = list(args.set) + ([f"train.steps={args.steps}"] if args.steps is not None else [])
   config = get_config(args.config, args.variant, overrides, world=args.world)  # ConfigError names a bad field before anything is written
   out_dir = args.out_dir or os.path.join("runs", f"{args.config}_{args.variant}_{stage}")

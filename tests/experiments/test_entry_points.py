@@ -136,6 +136,13 @@ def test_the_config_flags_mean_the_same_in_every_entry_point(help_outputs):
   assert len(building) >= 18 and all("--set" in help_outputs[m]["stdout"] for m in building), building
 
 
+def test_the_commands_that_train_or_drive_keep_compiled_programs_and_the_benchmarks_do_not(help_outputs):
+  """`--compile_cache` (mfjax.compile_cache) on the training and driving commands; benchmarks time fresh compiles."""
+  caching = {m for m, out in help_outputs.items() if "--compile_cache" in out["stdout"]}
+  assert caching == {f"experiments.{name}" for name in
+                     ("pretrain", "train", "record_dataset", "closed_loop", "open_loop", "study", "evaluate_expert")}, caching
+
+
 def test_preset_specs_name_the_compile_options():
   from experiments.config_flags import preset_specs
 
