@@ -66,9 +66,15 @@ def add_set(parser: argparse.ArgumentParser, example: str = "world.traffic.num_v
   parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help=f"{what}, e.g. {example}")
 
 
+def _cache_dir(text: str) -> str:
+  if not text.strip():
+    raise argparse.ArgumentTypeError("give a directory, or 'off' for no cache")
+  return text
+
+
 def add_compile_cache(parser: argparse.ArgumentParser) -> None:
   """--compile_cache: the directory of compiled programs kept between runs (`mfjax.compile_cache.enable`)."""
-  parser.add_argument("--compile_cache", default=None, metavar="DIR",
+  parser.add_argument("--compile_cache", default=None, metavar="DIR", type=_cache_dir,
                       help="keep compiled programs in DIR and reuse them in later runs (default runs/jax_cache, or "
                            "$MFJAX_COMPILE_CACHE); 'off' for none")
 

@@ -1,4 +1,4 @@
-"""mfjax.compile_cache: which directory the entry points' compilation cache uses, and that it writes and reads programs."""
+"""mfjax.compile_cache: which directory the entry points' cache uses; it writes, reads and refuses entries."""
 
 import contextlib
 import os

@@ -139,8 +139,8 @@ def test_the_config_flags_mean_the_same_in_every_entry_point(help_outputs):
 def test_the_commands_that_train_or_drive_keep_compiled_programs_and_the_benchmarks_do_not(help_outputs):
   """`--compile_cache` (mfjax.compile_cache) on the training and driving commands; benchmarks time fresh compiles."""
   caching = {m for m, out in help_outputs.items() if "--compile_cache" in out["stdout"]}
-  assert caching == {f"experiments.{name}" for name in
-                     ("pretrain", "train", "record_dataset", "closed_loop", "open_loop", "study", "evaluate_expert")}, caching
+  names = ("pretrain", "train", "record_dataset", "closed_loop", "open_loop", "study", "evaluate_expert")
+  assert caching == {f"experiments.{name}" for name in names}, caching
 
 
 def test_preset_specs_name_the_compile_options():
