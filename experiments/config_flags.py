@@ -67,8 +67,13 @@ def add_set(parser: argparse.ArgumentParser, example: str = "world.traffic.num_v
 
 
 def _cache_dir(text: str) -> str:
-  if not text.strip():
-    raise argparse.ArgumentTypeError("give a directory, or 'off' for no cache")
+  """`mfjax.compile_cache.resolve`'s check of a --compile_cache value, as the parser's error."""
+  from mfjax.compile_cache import resolve
+
+  try:
+    resolve(text)
+  except ValueError as error:
+    raise argparse.ArgumentTypeError(str(error)) from None
   return text
 
 

@@ -67,7 +67,7 @@ def enable(directory: Optional[str] = None) -> Optional[str]:
   path = resolve(directory)
   if path is not None:
     os.makedirs(path, exist_ok=True)
-  if path != jax.config.jax_compilation_cache_dir or bool(path) != jax.config.jax_enable_compilation_cache:
+  if path != jax.config.jax_compilation_cache_dir or (path is not None) != jax.config.jax_enable_compilation_cache:
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_enable_compilation_cache", path is not None)
     _jax_cache.reset_cache()

@@ -6,6 +6,7 @@ import os
 import jax
 import numpy as np
 import pytest
+from jax.experimental.compilation_cache import compilation_cache as jax_cache
 
 from mfjax import compile_cache
 
@@ -21,7 +22,7 @@ def _jax_cache_restored():
     jax.config.update("jax_compilation_cache_dir", saved[0])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", saved[1])
     jax.config.update("jax_enable_compilation_cache", saved[2])
-    compile_cache._jax_cache.reset_cache()
+    jax_cache.reset_cache()
 
 
 def test_the_directory_an_argument_the_environment_or_jax_names(monkeypatch):
