@@ -1,6 +1,6 @@
 """Benchmark (not a test): in-loop training throughput of a preset on this machine.
 
-    python -m experiments.bench_train                  # cpu_2026a (XLA's defaults) and cpu side by side, both stages
+    python -m experiments.bench_train                  # cpu_2026a (XLA's defaults), cpu, cpu_lowres; both stages
     python -m experiments.bench_train --configs cpu_2026a@xla,cpu@xla,cpu   # and cpu without mfjax's compile options
     python -m experiments.bench_train --configs cpu --stages imitation --repeats 5
     python -m experiments.bench_train --configs cpu --world tiny --set rollout.num_envs=8
@@ -21,7 +21,8 @@ the same devices. It prints medians of `--repeats` timed calls:
 A preset named `NAME@xla` is compiled with XLA's default options instead of
 mfjax's (`mfjax.compile_options`: YNNPACK for single dots only on CPU), so
 one run times both; `cpu_2026a@xla` is the preset users trained on CPU
-before the `cpu` preset and the options.
+before the `cpu` preset and the options, and `cpu_lowres` is `cpu` at half
+the sensor resolution.
 
 With several presets it ends with their train samples/s side by side and
 each one's ratio to the first preset's, stage by stage (all from the same
@@ -105,7 +106,7 @@ def _bench_stage(config, stage: str, repeats: int, peak: float, devices=None) ->
 
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  config_flags.add_configs(parser, "cpu_2026a@xla,cpu",
+  config_flags.add_configs(parser, "cpu_2026a@xla,cpu,cpu_lowres",
                            " (NAME@xla: XLA's default compile options); ratios are to the first")
   config_flags.add_world(parser, None, " of every config")
   parser.add_argument("--stages", default="pretrain,imitation")

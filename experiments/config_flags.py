@@ -1,6 +1,6 @@
 """The config flags every entry point shares, so that each means the same thing in every command.
 
-  --config NAME         a `Config` preset (`mfjax.configs.PRESETS`: paper, cpu, cpu_2026a, tiny)
+  --config NAME         a `Config` preset (`mfjax.configs.PRESETS`: paper, cpu, cpu_lowres, cpu_2026a, tiny)
   --configs A,B         several `Config` presets (benchmarks that compare them); in the speed benchmarks
                         NAME@xla compiles NAME's programs with XLA's default options instead of mfjax's
                         (`mfjax.compile_options`), so one run times both

@@ -1,6 +1,6 @@
 """Hand count of forward FLOPs per sample, part by part, from a preset's shapes (no JAX, no compile).
 
-    python -m experiments.flop_estimate                    # cpu_2026a, cpu, tiny
+    python -m experiments.flop_estimate                    # cpu_2026a, cpu, cpu_lowres, tiny
     python -m experiments.flop_estimate --configs paper
     python -m experiments.flop_estimate --configs cpu --set model.token_dim=128
 
@@ -65,8 +65,9 @@ def estimate(c) -> dict[str, float]:
     f += dense(S*S, d, ci) + wp * tlayer(h, R, d, m.mlp_ratio, True) + dense(h*w, d, ci)
     mbt += f
   out["MBT"] = mbt
-  ih, iw = cam.height // 32, cam.width // 32; bh = lid.bev_size // 32; N = ih*iw + bh*bh; D = m.token_dim
-  out["tokens+ViT"] = dense(N, m.feature_dim*16, D) + m.vit_layers * tlayer(N, N, D, m.mlp_ratio, False)
+  px = m.token_px
+  ih, iw = cam.height // px, cam.width // px; bh = lid.bev_size // px; N = ih*iw + bh*bh; D = m.token_dim
+  out["tokens+ViT"] = dense(N, m.feature_dim * m.patch_size**2, D) + m.vit_layers * tlayer(N, N, D, m.mlp_ratio, False)
   def decoder(h, w, oh, ow, oc):
     C = m.head_channels; f = dense(h*w, D, C)
     while h*2 <= oh and w*2 <= ow: h, w = h*2, w*2; f += conv(h*w, 3, C, C)
@@ -74,13 +75,13 @@ def estimate(c) -> dict[str, float]:
   oh, ow = cam.height // m.perception_stride, cam.width // m.perception_stride; s = m.bev_label_size
   out["image heads"] = decoder(ih, iw, oh, ow, 1) + decoder(ih, iw, oh, ow, m.num_semantic_classes)
   out["BEV heads"] = decoder(bh, bh, s, s, m.head_channels) + 3*conv(s*s, 3, m.head_channels, m.head_channels)
-  Dd = m.decoder_dim; px = 32
+  Dd = m.decoder_dim
   out["MAE decoder (pretraining)"] = dense(N, D, Dd) + m.decoder_layers * tlayer(N, N, Dd, m.mlp_ratio, False) + \
       dense(N, Dd, Dd) + dense(ih*iw, Dd, px*px*3) + dense(bh*bh, Dd, px*px*2) + dense(N, Dd, D)
   return out
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  config_flags.add_configs(parser, "cpu_2026a,cpu,tiny")
+  config_flags.add_configs(parser, "cpu_2026a,cpu,cpu_lowres,tiny")
   config_flags.add_set(parser, "model.token_dim=128", "overrides of every config")
   args = parser.parse_args(argv)
   for name in args.configs.split(","):

@@ -1,11 +1,11 @@
-"""Named presets: `paper` (the paper's shapes), `cpu` (a 2-core CPU), `cpu_2026a` (the earlier cpu) and `tiny` (tests).
+"""Named presets: `paper` (the paper's shapes), `cpu`, `cpu_lowres` and `cpu_2026a` (2-core CPUs), `tiny` (tests).
 
 Presets are data. `get_config(name)` returns a validated `Config`; `world`
 swaps in another world preset (`mfjax.configs.world.WORLD_PRESETS`),
 `variant` applies one of the paper's ablation settings (`VARIANTS`) on top,
 and `overrides` are dotted `field=value` strings (see `overrides.py`). Each
 preset's world is the world preset of the same size: `paper` drives in the
-`paper` world, `cpu` and `cpu_2026a` in `cpu`, `tiny` in `tiny`.
+`paper` world, `cpu`, `cpu_lowres` and `cpu_2026a` in `cpu`, `tiny` in `tiny`.
 """
 
 from __future__ import annotations
@@ -82,7 +82,27 @@ CPU = Config(
     world=WORLD_PRESETS["cpu"],
 )
 
-# The cpu preset until the fast one below (the earlier embedded model, now
+# `cpu` at half the sensor resolution: a 32x128 stitched image (the same three 60-degree
+# cameras) and a 64x64 LiDAR BEV at 2 px/m (still 32 m), the network and recipe of `cpu`
+# otherwise, with stage 1's polar columns at the stage-1 image width (32) and stage 2's at 16,
+# and tokens of 2x2 feature cells (16 px) so that the token grid, and the patches that masked
+# training and patch damage blank, stay `cpu`'s: 2x8 image + 4x4 BEV tokens of the same view.
+# Most of `cpu`'s update is MBT stage 1 over 64 image columns and the trunks' layout copies, so
+# this one trains faster (BUILD_NOTES "Training speed"). A traffic-light head (0.5 m wide) spans
+# about 1.3 px at 20 m here, 2.5 px in `cpu`. Its model, trained as `cpu`'s was, drove better
+# without damage and worse at 50-75 % (BUILD_NOTES "The `cpu_lowres`-preset run"), so the
+# embedded model stays `cpu`'s.
+CPU_LOWRES = dataclasses.replace(
+    CPU,
+    name="cpu_lowres",
+    camera=CameraConfig(height=32, width=128, camera_width_px=128 * 320 / 704),
+    lidar=dataclasses.replace(CPU.lidar, bev_size=64, pixels_per_meter=2.0),
+    # The TransFuser rows' GPT anchors must divide its stage-4 maps (1x4 image, 2x2 BEV).
+    model=dataclasses.replace(CPU.model, mbt_polar_columns=(32, 16), patch_size=2, gpt_image_anchors=(1, 4),
+                              gpt_bev_anchors=(2, 2)),
+)
+
+# The `cpu` preset until the one above (the earlier embedded model, now
 # mfjax/assets/cpu_2026a_imitation, was trained with it, and its config.json holds these values): 64x256 image, 128x128 BEV
 # at 4 px/m (still 32 m), 16 + 16 = 32 tokens of 128, batch 16. Kept for comparisons
 # (experiments.bench_train runs it beside `cpu`).
@@ -180,7 +200,9 @@ TINY = Config(
     world=WORLD_PRESETS["tiny"],
 )
 
-PRESETS: dict[str, Config] = {"paper": PAPER, "cpu": CPU, "cpu_2026a": CPU_2026A, "tiny": TINY}
+PRESETS: dict[str, Config] = {
+    "paper": PAPER, "cpu": CPU, "cpu_lowres": CPU_LOWRES, "cpu_2026a": CPU_2026A, "tiny": TINY,
+}
 
 # Every row of the paper's Tables I-III as data: overrides on a preset. Table III
 # (ablation) rows are named <early fusion>_<late fusion>; the TransFuser-family

@@ -29,7 +29,7 @@ def _old_layout(config: Config) -> dict:
 
 
 def test_every_preset_drives_in_the_world_it_always_did():
-  expected = {"paper": "paper", "cpu": "cpu", "cpu_2026a": "cpu", "tiny": "tiny"}
+  expected = {"paper": "paper", "cpu": "cpu", "cpu_lowres": "cpu", "cpu_2026a": "cpu", "tiny": "tiny"}
   assert set(expected) == set(PRESETS)
   for name, world in expected.items():
     config = get_config(name)

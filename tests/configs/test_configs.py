@@ -18,7 +18,8 @@ def test_presets_validate_and_are_hashable(name):
 
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
 def test_every_variant_validates(variant):
-  get_config("tiny", variant)
+  for preset in ("tiny", "cpu", "cpu_lowres"):
+    get_config(preset, variant)
 
 
 def test_paper_preset_has_the_papers_numbers():
@@ -61,6 +62,25 @@ def test_the_shipped_models_are_the_cpu_and_cpu_2026a_presets():
   fast = get_config("cpu")
   assert fast.model != preset.model
   assert (fast.camera, fast.lidar) == (preset.camera, preset.lidar)  # the same sensors, so the same pictures
+
+
+def test_cpu_lowres_is_cpu_at_half_the_sensor_resolution_with_the_same_token_grid():
+  """Half the camera pixels and BEV cells, the same view (fields of view, 32 m of BEV) and the same tokens."""
+  low, cpu = get_config("cpu_lowres"), get_config("cpu")
+  assert (low.camera.height, low.camera.width) == (cpu.camera.height // 2, cpu.camera.width // 2)
+  assert low.camera.focal_px == cpu.camera.focal_px / 2 and low.camera.camera_fov_deg == cpu.camera.camera_fov_deg
+  assert low.lidar.bev_size == cpu.lidar.bev_size // 2 and low.lidar.range_m == cpu.lidar.range_m == 32.0
+  # A token (and a patch that masking or patch damage blanks) covers the same view in both.
+  assert low.model.token_px == cpu.model.token_px // 2
+  for preset in (low, cpu):
+    grid = (preset.camera.height // preset.model.token_px, preset.camera.width // preset.model.token_px,
+            preset.lidar.bev_size // preset.model.token_px)
+    assert grid == (2, 8, 4)
+  changed = {f.name for f in dataclasses.fields(low.model) if getattr(low.model, f.name) != getattr(cpu.model, f.name)}
+  assert changed == {"mbt_polar_columns", "patch_size", "gpt_image_anchors", "gpt_bev_anchors"}
+  assert low.model.mbt_polar_columns == (low.camera.width // 4, low.camera.width // 8)  # one per image column
+  for section in ("loss", "optimizer", "train", "rollout", "world", "controller"):
+    assert getattr(low, section) == getattr(cpu, section), section
 
 
 def test_config_is_a_valid_jit_static_argument():
@@ -123,7 +143,7 @@ def test_unknown_names_are_rejected():
     get_config("tiny", "swin")
 
 
-@pytest.mark.parametrize("name", ["paper", "cpu", "cpu_2026a", "tiny"])
+@pytest.mark.parametrize("name", ["paper", "cpu", "cpu_lowres", "cpu_2026a", "tiny"])
 @pytest.mark.parametrize("variant", ["maskfuser", "transfuser", "image_only"])
 def test_config_round_trips_through_json(name, variant):
   import dataclasses

@@ -128,7 +128,7 @@ def test_the_config_flags_mean_the_same_in_every_entry_point(help_outputs):
     if "--world" in text:
       assert "--world {cpu,paper,tiny}" in text, module
     if "--config " in text or "--config {" in text:
-      assert "--config {cpu,cpu_2026a,paper,tiny}" in text, module
+      assert "--config {cpu,cpu_2026a,cpu_lowres,paper,tiny}" in text, module
   root = pathlib.Path(__file__).resolve().parents[2]
   for path in (root / "experiments").glob("*.py"):
     assert not re.search(r"""["']--presets?["']""", path.read_text()), path.name
