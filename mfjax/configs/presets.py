@@ -95,14 +95,14 @@ CPU = Config(
 CPU_LOWRES = dataclasses.replace(
     CPU,
     name="cpu_lowres",
-    camera=CameraConfig(height=32, width=128, camera_width_px=128 * 320 / 704),
+    camera=dataclasses.replace(CPU.camera, height=32, width=128, camera_width_px=128 * 320 / 704),
     lidar=dataclasses.replace(CPU.lidar, bev_size=64, pixels_per_meter=2.0),
     # The TransFuser rows' GPT anchors must divide its stage-4 maps (1x4 image, 2x2 BEV).
     model=dataclasses.replace(CPU.model, mbt_polar_columns=(32, 16), patch_size=2, gpt_image_anchors=(1, 4),
                               gpt_bev_anchors=(2, 2)),
 )
 
-# The `cpu` preset until the one above (the earlier embedded model, now
+# The cpu preset until `cpu` above (the earlier embedded model, now
 # mfjax/assets/cpu_2026a_imitation, was trained with it, and its config.json holds these values): 64x256 image, 128x128 BEV
 # at 4 px/m (still 32 m), 16 + 16 = 32 tokens of 128, batch 16. Kept for comparisons
 # (experiments.bench_train runs it beside `cpu`).
