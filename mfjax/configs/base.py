@@ -323,6 +323,8 @@ class TrainConfig:
   lidar_rotation_prob: float = 0.9  # TransFuser: 1 - inv_augment_prob
   augment_mask_ratio: float = 0.0  # imitation: the masked-augmentation ratio (0 = off)
   augment_damage: str = "patch"  # what the ratio hides: a mode of mfjax.sensors.damage.DAMAGE_MODES
+  # 'fixed': every sample at augment_mask_ratio; 'uniform': each sample's ratio uniform in [0, augment_mask_ratio)
+  augment_ratio_draw: str = "fixed"
   log_every: int = 50  # steps between metric lines
   checkpoint_every: int = 1000  # steps between checkpoints
   keep_checkpoints: int = 3  # the last k are kept
@@ -339,10 +341,15 @@ class TrainConfig:
     _check(0.0 <= self.lidar_rotation_prob <= 1.0, f"train.lidar_rotation_prob must be in [0, 1], got {self.lidar_rotation_prob}")
     for name in ("log_every", "checkpoint_every", "keep_checkpoints"):
       _check(getattr(self, name) > 0, f"train.{name} must be > 0, got {getattr(self, name)}")
-    from mfjax.sensors.damage import DAMAGE_MODES  # the one damage vocabulary (evaluation and training)
+    from mfjax.sensors.damage import DAMAGE_MODES, TOKEN_MODES  # the one damage vocabulary (evaluation and training)
 
     _check(self.augment_damage in DAMAGE_MODES,
            f"train.augment_damage must be one of {', '.join(DAMAGE_MODES)}, got {self.augment_damage!r}")
+    _check(self.augment_ratio_draw in ("fixed", "uniform"),
+           f"train.augment_ratio_draw must be 'fixed' or 'uniform', got {self.augment_ratio_draw!r}")
+    _check(self.augment_ratio_draw == "fixed" or self.augment_damage not in TOKEN_MODES,
+           f"train.augment_ratio_draw='uniform' draws a ratio per sample, which train.augment_damage="
+           f"{self.augment_damage!r} cannot take: token masking hides one count of tokens per batch; use 'fixed'")
 
 
 PRETRAIN_BEHAVIOURS = ("expert", "noisy_expert", "dagger")

@@ -4,6 +4,7 @@
 
     rng        = fold_in(state.rng, state.step)
     mask noise = per-sample, from (rng, sample id)    # masks do not depend on sharding
+    augmentation = per-sample ratio and patches, from fold_in(rng, 3) and fold_in(rng, 1)  # imitation
     dropout    = from fold_in(rng, 2) (and the device index under a data axis)
     grads      = d objective / d params                # this device's shard, on the stage's terms
     grads, metrics = pmean(., axis_name)               # when axis_name is set
@@ -56,9 +57,25 @@ def stage_masking(model: MaskFuser, stage: Stage) -> tuple[float, bool]:
   raise ValueError(f"stage must be 'pretrain' or 'imitation', got {stage!r}")
 
 
-def augment_inputs(inputs: SensorInput, rng: jax.Array, sample_ids: jax.Array, ratio: float, patch_px: int,
+def augment_ratios(rng: jax.Array, sample_ids: jax.Array, ratio: float, draw: str = "fixed") -> float | jax.Array:
+  """The masked augmentation's ratio of each sample (`train.augment_ratio_draw`).
+
+  'fixed': `ratio` itself, every sample alike. 'uniform': [B] float32, each
+  sample's ratio uniform in [0, `ratio`), drawn from (fold_in(rng, i), i its
+  global id in `sample_ids` [B] int32), so it does not depend on sharding.
+  """
+  if draw == "fixed":
+    return ratio
+  if draw == "uniform":
+    return jax.vmap(lambda i: ratio * jax.random.uniform(jax.random.fold_in(rng, i)))(sample_ids)
+  raise ValueError(f"train.augment_ratio_draw must be 'fixed' or 'uniform', got {draw!r}")
+
+
+def augment_inputs(inputs: SensorInput, rng: jax.Array, sample_ids: jax.Array, ratio: float | jax.Array, patch_px: int,
                    damage: str = "patch", lidar=None) -> SensorInput:
   """Masked-input augmentation: the sensor damage `damage` (default: `ratio` of camera and BEV patches blanked).
+
+  `ratio` is a float or a [B] array (one per sample, `augment_ratios`).
 
   The same damage as the sensor-damage evaluation (`mfjax.sensors.damage`), on
   raw inputs (raw LiDAR points too, for the pillar encoder), so that it also
@@ -101,6 +118,7 @@ def make_update_fn(
   length = num_tokens(model.config)
   augment = model.config.train.augment_mask_ratio if stage == "imitation" else 0.0
   damage = model.config.train.augment_damage
+  draw = model.config.train.augment_ratio_draw
   if augment > 0 and damage in TOKEN_MODES:  # masked augmentation of the joint tokens: MAE masking in imitation
     check_token_ratios(model.config, [augment])  # refuses TransFuser / CNN rows, and ratios that hide every token
     mask_ratio, augment = augment, 0.0
@@ -110,7 +128,8 @@ def make_update_fn(
     rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
     noise = per_sample_noise(rng, sample_ids, length) if mask_ratio > 0 else None
     if augment > 0:
-      inputs = augment_inputs(inputs, jax.random.fold_in(rng, 1), sample_ids, augment, patch_px, damage,
+      ratio = augment_ratios(jax.random.fold_in(rng, 3), sample_ids, augment, draw)
+      inputs = augment_inputs(inputs, jax.random.fold_in(rng, 1), sample_ids, ratio, patch_px, damage,
                               model.config.lidar)
     dropout_rng = jax.random.fold_in(rng, 2)
     if axis_name is not None:

@@ -139,3 +139,7 @@ def test_unknown_modes_are_refused():
     check_damage("mud")
   with pytest.raises(ConfigError, match="augment_damage"):
     get_config("tiny", overrides=["train.augment_damage=mud"])
+  with pytest.raises(ConfigError, match="augment_ratio_draw must be 'fixed' or 'uniform'"):
+    get_config("tiny", overrides=["train.augment_ratio_draw=beta"])
+  with pytest.raises(ConfigError, match="augment_ratio_draw='uniform' draws a ratio per sample"):
+    get_config("tiny", overrides=["train.augment_ratio_draw=uniform", "train.augment_damage=token"])

@@ -70,3 +70,26 @@ def test_masked_input_augmentation_blanks_whole_patches_per_sample():
   alone = jax.tree.map(lambda x: x[1:], inputs)
   again = augment_inputs(alone, jax.random.key(1), jnp.array([1]), 0.5, 32, lidar=config.lidar)  # sample 1 alone: same damage
   np.testing.assert_array_equal(again.image[0], out.image[1])
+
+
+def test_uniform_augmentation_draws_each_samples_ratio_and_blanks_its_count():
+  from mfjax.train.step import augment_inputs, augment_ratios
+
+  config = get_config("tiny")  # 32 x 128 camera, 32-px patches: 4 camera patches
+  inputs, _ = random_batch(jax.random.key(0), config, 8)
+  inputs = inputs.replace(image=inputs.image + 1.0)  # no pixel is 0 before masking
+  ids = jnp.arange(8)
+  assert augment_ratios(jax.random.key(2), ids, 0.75, "fixed") == 0.75
+  ratios = np.asarray(augment_ratios(jax.random.key(2), ids, 0.75, "uniform"))
+  assert ratios.shape == (8,) and ratios.dtype == np.float32
+  assert (ratios >= 0).all() and (ratios < 0.75).all() and len(set(ratios.tolist())) == 8
+  out = augment_inputs(inputs, jax.random.key(1), ids, jnp.asarray(ratios), 32, lidar=config.lidar)
+  zero_patches = (np.asarray(out.image).reshape(8, 1, 32, 4, 32, 3) == 0).all(axis=(2, 4, 5)).sum(axis=(1, 2))
+  expected = 4 - np.floor(4 * (1 - ratios)).astype(int)  # MAE's count at each sample's own ratio
+  np.testing.assert_array_equal(zero_patches, expected)
+  assert len(set(expected.tolist())) > 1  # the draw spreads the damage over counts (a fixed ratio gives one)
+  # Each sample's ratio depends only on (rng, its global id): sample 5 alone draws the same.
+  alone = np.asarray(augment_ratios(jax.random.key(2), jnp.array([5]), 0.75, "uniform"))
+  assert alone.tolist() == ratios[5:6].tolist()
+  with pytest.raises(ValueError, match="augment_ratio_draw"):
+    augment_ratios(jax.random.key(2), ids, 0.75, "beta")

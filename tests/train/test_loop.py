@@ -46,10 +46,10 @@ def test_killed_and_resumed_run_ends_where_an_uninterrupted_one_does(config, tmp
 
 
 def test_the_update_compiles_once():
-  """Imitation with masked-input augmentation: three steps, one compilation."""
+  """Imitation with masked-input augmentation (a ratio drawn per sample): three steps, one compilation."""
   from mfjax.train.state import config_initialiser, example_inputs
 
-  config = get_config("tiny", overrides=["train.augment_mask_ratio=0.25"])
+  config = get_config("tiny", overrides=["train.augment_mask_ratio=0.25", "train.augment_ratio_draw=uniform"])
   model, optimizer, init, _ = config_initialiser(config)  # the tiny network's initialiser, shared with the test above
   batches = synthetic_batch_fn(config)
   mesh = data_mesh(1)
