@@ -2,7 +2,7 @@
 
     python -m experiments.attention --checkpoint mfjax/assets/cpu_imitation --out docs/attention_cpu_imitation.png
     python -m experiments.attention --checkpoint RUN --query bev:3,2 --query image:1,4 --layer 0
-    python -m experiments.attention --situations --out docs/attention_situations_cpu_imitation.png
+    python -m experiments.attention --checkpoint mfjax/assets/cpu_imitation --situations --out docs/attention_situations_cpu_imitation.png
 
 Renders the camera and LiDAR of a suite route's first frame (the closed
 loop's sensors, the route's weather), runs the network once in driving mode

@@ -5,7 +5,7 @@
     python -m experiments.bench_closed_loop --suite smoke --mask_ratios 0 --slots 1 --split
 
 Runs `evaluate` twice on the same episodes (mask ratios x repeats x routes)
-with the embedded model (`mfjax/assets/cpu_imitation`, or --checkpoint):
+with the embedded model (`mfjax/assets/cpu_lowres_imitation`, or --checkpoint):
 
   * old: `slots=None`, one slot per episode, no refills; the batch runs
     until its last episode ends;

@@ -87,6 +87,6 @@ def add_compile_cache(parser: argparse.ArgumentParser) -> None:
 def add_checkpoint(parser: argparse.ArgumentParser) -> None:
   """--checkpoint and --step: the trained model a command loads (`mfjax.checkpoints.load_model`)."""
   parser.add_argument("--checkpoint", default=None,
-                      help="training run directory or exported model (default: the embedded cpu-preset model, "
-                           "mfjax/assets/cpu_imitation)")
+                      help="training run directory or exported model (default: the embedded cpu_lowres-preset "
+                           "model, mfjax/assets/cpu_lowres_imitation)")
   parser.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")

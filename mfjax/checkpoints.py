@@ -59,8 +59,9 @@ from mfjax.integrity import CHECKSUMS, read_checksums, verify_checksums
 
 RUN_ITEM = "run"  # the step item holding {'format', 'config', 'stage'}
 MODEL_FILES = ("config.json", "params.msgpack", "meta.json")  # an exported model, besides sha256.json
-# The cpu-preset model trained by the command in BUILD_NOTES.md, shipped for the closed-loop default run.
-EMBEDDED_MODEL = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "cpu_imitation")
+# The cpu_lowres-preset model trained by the commands in BUILD_NOTES.md, shipped for the closed-loop default run
+# (assets/ also holds the two before it: cpu_imitation, the `cpu` preset's, and cpu_2026a_imitation).
+EMBEDDED_MODEL = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "cpu_lowres_imitation")
 
 
 def param_shapes(config: Config, driving: bool = False) -> Any:

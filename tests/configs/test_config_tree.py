@@ -141,14 +141,18 @@ def test_unknown_fields_still_raise_naming_the_field():
 def test_the_shipped_models_load_with_their_presets_world_and_the_default_controller():
   from mfjax.checkpoints import EMBEDDED_MODEL
 
-  for directory, preset in ((EMBEDDED_MODEL, "cpu"), (os.path.join(os.path.dirname(EMBEDDED_MODEL), "cpu_2026a_imitation"),
-                                                      "cpu_2026a")):
+  assets = os.path.dirname(EMBEDDED_MODEL)
+  for directory, preset in ((EMBEDDED_MODEL, "cpu_lowres"), (os.path.join(assets, "cpu_imitation"), "cpu"),
+                            (os.path.join(assets, "cpu_2026a_imitation"), "cpu_2026a")):
     path = os.path.join(directory, "config.json")
     if not os.path.exists(path):
       pytest.skip("no embedded models in this checkout")
     with open(path) as f:
       saved = json.load(f)
-    assert "world" not in saved and saved["rollout"]["world"] == "cpu"  # the earlier layout, never rewritten
+    if preset == "cpu_lowres":  # exported with today's layout: the world is a section of its own
+      assert saved["world"]["name"] == "cpu" and "world" not in saved["rollout"]
+    else:  # the earlier layout, never rewritten
+      assert "world" not in saved and saved["rollout"]["world"] == "cpu"
     config = config_from_dict(saved)
     assert config.world == get_config(preset).world == WORLD_PRESETS["cpu"]
     assert config.controller == ControllerConfig()

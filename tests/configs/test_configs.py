@@ -36,21 +36,29 @@ def test_paper_preset_has_the_papers_numbers():
   assert abs(c.model.max_depth * c.model.mbt_depth_fractions[1][1] - 30.4) < 0.2
 
 
-def test_the_shipped_models_are_the_cpu_and_cpu_2026a_presets():
-  """The embedded model is the `cpu` preset's; the earlier one (assets/cpu_2026a_imitation) is `cpu_2026a`'s."""
+def test_the_shipped_models_are_the_cpu_lowres_cpu_and_cpu_2026a_presets():
+  """The embedded model is `cpu_lowres`'s; the two before it (assets/cpu_imitation, cpu_2026a_imitation) are
+  `cpu`'s and `cpu_2026a`'s."""
   import json
   import os
 
   from mfjax.checkpoints import EMBEDDED_MODEL
   from mfjax.configs import config_from_dict
 
-  path = os.path.join(EMBEDDED_MODEL, "config.json")
-  earlier = os.path.join(os.path.dirname(EMBEDDED_MODEL), "cpu_2026a_imitation", "config.json")
-  if not (os.path.exists(path) and os.path.exists(earlier)):
+  assets = os.path.dirname(EMBEDDED_MODEL)
+  path, cpu_path = os.path.join(EMBEDDED_MODEL, "config.json"), os.path.join(assets, "cpu_imitation", "config.json")
+  earlier = os.path.join(assets, "cpu_2026a_imitation", "config.json")
+  if not all(os.path.exists(p) for p in (path, cpu_path, earlier)):
     pytest.skip("no embedded models in this checkout")
+  assert os.path.basename(EMBEDDED_MODEL) == "cpu_lowres_imitation"
   embedded = config_from_dict(json.load(open(path)))
-  assert embedded.model == get_config("cpu").model and embedded.train.augment_mask_ratio == 0.5
-  assert (embedded.camera, embedded.lidar) == (get_config("cpu").camera, get_config("cpu").lidar)
+  low = get_config("cpu_lowres")
+  assert embedded.name == "cpu_lowres" and embedded.rollout.dagger_beta == 0.5
+  assert (embedded.train.augment_mask_ratio, embedded.train.augment_ratio_draw) == (0.75, "uniform")
+  assert (embedded.camera, embedded.lidar, embedded.model) == (low.camera, low.lidar, low.model)
+  cpu_model = config_from_dict(json.load(open(cpu_path)))
+  assert cpu_model.model == get_config("cpu").model and cpu_model.train.augment_mask_ratio == 0.5
+  assert (cpu_model.camera, cpu_model.lidar) == (get_config("cpu").camera, get_config("cpu").lidar)
   shipped, preset = config_from_dict(json.load(open(earlier))), get_config("cpu_2026a")
   # The 4-stage TransFuser fields got cpu-sized values after the export; MaskFuser does not read them.
   transfuser_only = {"deep_stage_widths", "deep_stage_depths", "gpt_image_anchors", "gpt_bev_anchors",
