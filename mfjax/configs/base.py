@@ -539,22 +539,42 @@ def upgrade_config_dict(data: dict) -> dict:
   existed, the shipped models among them) names its world preset in
   `rollout.world`: that key becomes `world` = the preset's fields, and
   `controller` = `ControllerConfig()`'s, the constants every run used then.
-  A dict with a `world` section is returned unchanged (a copy either way).
+  Then every field the dict lacks gets its dataclass default (a field added
+  since it was saved, such as `train.augment_ratio_draw`: the value every
+  run had before), so a run saved before a field existed resumes and
+  compares as it did. Fields it has are kept. A copy either way.
   Both `config_from_dict` and the resume comparison
   (`mfjax.train.checkpoint`) read dicts through it.
 
   Raises ConfigError when `rollout.world` names no world preset.
   """
   data = copy.deepcopy(data)
-  if not isinstance(data, dict) or "world" in data:
+  if not isinstance(data, dict):
     return data
-  rollout = data.get("rollout")
-  name = rollout.pop("world", "paper") if isinstance(rollout, dict) else "paper"  # 'paper': the old field's default
-  if name not in WORLD_PRESETS:
-    raise ConfigError(f"rollout.world={name!r} is not a world preset; choose one of {sorted(WORLD_PRESETS)}")
-  data["world"] = json.loads(json.dumps(dataclasses.asdict(WORLD_PRESETS[name])))
-  data.setdefault("controller", json.loads(json.dumps(dataclasses.asdict(ControllerConfig()))))
+  if "world" not in data:
+    rollout = data.get("rollout")
+    name = rollout.pop("world", "paper") if isinstance(rollout, dict) else "paper"  # 'paper': the old field's default
+    if name not in WORLD_PRESETS:
+      raise ConfigError(f"rollout.world={name!r} is not a world preset; choose one of {sorted(WORLD_PRESETS)}")
+    data["world"] = json.loads(json.dumps(dataclasses.asdict(WORLD_PRESETS[name])))
+    data.setdefault("controller", json.loads(json.dumps(dataclasses.asdict(ControllerConfig()))))
+  _fill_defaults(Config(), data)
   return data
+
+
+def _fill_defaults(default, values: dict) -> None:
+  """Adds to `values` (in place) every field of the dataclass instance `default` it lacks, as JSON, recursively.
+
+  A field added to mfjax after a dict was saved takes its default, the
+  value every run had before the field existed. Fields `values` has, known
+  or not, are left as they are.
+  """
+  for field in dataclasses.fields(default):
+    value = getattr(default, field.name)
+    if field.name not in values:
+      values[field.name] = json.loads(json.dumps(dataclasses.asdict(value) if dataclasses.is_dataclass(value) else value))
+    elif dataclasses.is_dataclass(value) and isinstance(values[field.name], dict):
+      _fill_defaults(value, values[field.name])
 
 
 def config_from_dict(data: dict) -> Config:

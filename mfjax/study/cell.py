@@ -255,10 +255,13 @@ def recipe_keys(configs: dict[str, dict]) -> dict[str, str]:
   Two stages with one key train the same network from the same start with the same data stream, so one run
   serves both (`find_trained`). `configs` is `stage_configs`' dict or a record's "configs".
   """
+  from mfjax.configs.base import upgrade_config_dict
+
   keys, previous = {}, None
   for stage in STAGES:
     if stage in configs:
-      blob = json.dumps({"stage": stage, "config": configs[stage], "init": previous}, sort_keys=True)
+      config = upgrade_config_dict(configs[stage])  # a record saved before a config field existed: at its default
+      blob = json.dumps({"stage": stage, "config": config, "init": previous}, sort_keys=True)
       keys[stage] = previous = hashlib.sha256(blob.encode()).hexdigest()[:16]
   return keys
 

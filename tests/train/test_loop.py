@@ -75,3 +75,20 @@ def test_resume_with_a_different_model_is_refused(config, tmp_path):
   other = get_config("tiny", overrides=["model.vit_layers=3"])
   with pytest.raises(ValueError, match="model.vit_layers"):
     Checkpointer(str(tmp_path), other, resume=True)
+
+
+def test_a_run_saved_before_a_config_field_existed_resumes_and_keeps_its_recipe_key(config, tmp_path):
+  """A field added since (here train.augment_ratio_draw) reads as its default; a changed field is still refused."""
+  from mfjax.configs import config_to_dict
+  from mfjax.study.cell import recipe_keys
+  from mfjax.train import Checkpointer
+
+  Checkpointer(str(tmp_path), config).close()
+  saved = json.load(open(tmp_path / "config.json"))
+  del saved["train"]["augment_ratio_draw"]
+  json.dump(saved, open(tmp_path / "config.json", "w"))
+  Checkpointer(str(tmp_path), config, resume=True).close()  # no mismatch: the missing field is at its default
+  assert recipe_keys({"imitation": saved}) == recipe_keys({"imitation": config_to_dict(config)})
+  drawn = get_config("tiny", overrides=["train.augment_ratio_draw=uniform"])
+  with pytest.raises(ValueError, match="train.augment_ratio_draw"):
+    Checkpointer(str(tmp_path), drawn, resume=True)
