@@ -87,7 +87,8 @@ def test_a_run_saved_before_a_config_field_existed_resumes_and_keeps_its_recipe_
   saved = json.load(open(tmp_path / "config.json"))
   del saved["train"]["augment_ratio_draw"]
   json.dump(saved, open(tmp_path / "config.json", "w"))
-  Checkpointer(str(tmp_path), config, resume=True).close()  # no mismatch: the missing field is at its default
+  with pytest.warns(UserWarning, match="no complete checkpoint"):  # no mismatch: the missing field is at its default
+    Checkpointer(str(tmp_path), config, resume=True).close()
   assert recipe_keys({"imitation": saved}) == recipe_keys({"imitation": config_to_dict(config)})
   drawn = get_config("tiny", overrides=["train.augment_ratio_draw=uniform"])
   with pytest.raises(ValueError, match="train.augment_ratio_draw"):
