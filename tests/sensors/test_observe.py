@@ -5,12 +5,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mfjax.sensors import LabelsToInfo, SensorConfig, make_conditions, make_observation_fn, to_model_batch
+from mfjax.sensors import make_conditions, to_model_batch
 from mfjax.sensors.bev_labels import bev_semantic_map
 from mfjax.sensors.from_world import ground_map, scene_from_world
 from mfjax.sensors.scene import BEV_OTHER, ego_to_world, make_scene
-from mfjax.sim import DrivingEnv, create_env, get_world_config
+from mfjax.sim import DrivingEnv, get_world_config
 from mfjax.sim import lights as lights_lib
+
+# One xdist work unit with tests/test_integration.py: both drive the `tiny_sensor_env` programs (tests/conftest.py).
+pytestmark = pytest.mark.work_unit("tiny_sensor_env")
 
 
 @pytest.fixture(scope="module")
@@ -68,13 +71,10 @@ def test_jit_vmap_matches_single_frames_and_does_not_recompile(frame_fn, road_gr
 
 
 @pytest.mark.slow
-def test_env_observation_hook_and_model_batch(tiny):
+def test_env_observation_hook_and_model_batch(tiny, tiny_sensor_env):
   world_config = get_world_config("tiny")
-  sensors = SensorConfig(tiny, damage_ratio=0.25)
-  env = LabelsToInfo(create_env(world_config, batch_size=2, split="all", compute_expert=False,
-                                observation_fn=make_observation_fn(sensors, world_config)))
-  state = jax.jit(env.reset)(jax.random.PRNGKey(0))
-  state = jax.jit(env.step)(state, jnp.zeros((2, 3)))
+  _, reset, step = tiny_sensor_env  # 2 envs, the tiny preset's sensors at 25 % damage (tests/conftest.py)
+  state = step(reset(jax.random.PRNGKey(0)), jnp.zeros((2, 3)))
   obs, info = state.obs, state.info
   cam, lid, m = tiny.camera, tiny.lidar, tiny.model
   assert obs["pixels/camera"].shape == (2, cam.height, cam.width, 3)

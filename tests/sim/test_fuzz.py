@@ -87,8 +87,8 @@ def _all_finite(tree):
   return jnp.all(jnp.stack(leaves))
 
 
-def _rollout(env, batch, steps):
-  """A jitted rollout(rng) -> (final State, per-step records [T, B, ...])."""
+def _rollout(env, batch, steps, jit):
+  """rollout(rng) -> (final State, per-step records [T, B, ...]), jitted by `jit` (one `lax.scan` of `steps` steps)."""
   config, towns = env.config, env.towns
   half = dynamics.ego_half_extent(config)
   corners = jnp.array([[1, 1], [1, -1], [-1, 1], [-1, -1]], jnp.float32) * half[None]
@@ -123,7 +123,7 @@ def _rollout(env, batch, steps):
         "status": inf.status, "done": state.done, "end_time": inf.end_time,
     }
 
-  @jax.jit
+  @jit
   def rollout(rng):
     town = jnp.arange(batch, dtype=jnp.int32) % config.num_towns
     state = jax.vmap(env.reset_to)(jax.random.split(rng, batch), town)
@@ -170,10 +170,12 @@ def _recount_red_lights(rec):
 
 @pytest.mark.slow(seconds=60)
 @pytest.mark.parametrize("preset", list(RUNS))
-def test_fuzzed_rollouts_stay_finite_on_the_map_and_count_infractions_exactly(preset):
+def test_fuzzed_rollouts_stay_finite_on_the_map_and_count_infractions_exactly(preset, long_run_jit):
   batch, steps = RUNS[preset]
   env = DrivingEnv(preset, split="all", compute_expert=False)
-  final, rec = jax.tree.map(np.asarray, _rollout(env, batch, steps)(jax.random.PRNGKey(14)))
+  # 200-300 steps in one scan: at -O1 (`long_run_jit`) the cpu rollout compiled in 7.8 s and ran in 6.8 s, against
+  # 4.4 + 14.8 s at the suite's -O0 (BUILD_NOTES "Test suite speed").
+  final, rec = jax.tree.map(np.asarray, _rollout(env, batch, steps, long_run_jit)(jax.random.PRNGKey(14)))
   assert np.all(np.bincount(np.arange(batch) % env.config.num_towns) > 0)  # every town driven
 
   # No non-finite leaf on any step, the ego always inside its town.
