@@ -510,9 +510,14 @@ def initialiser_config(config: Config) -> Config:
   return dataclasses.replace(config, train=TrainConfig(), loss=LossConfig(), rollout=RolloutConfig())
 
 
+def _as_json(section) -> dict:
+  """A config dataclass as the JSON-ready dict it reads back from a file (tuples become lists)."""
+  return json.loads(json.dumps(dataclasses.asdict(section)))
+
+
 def config_to_dict(config: Config) -> dict:
   """A JSON-ready dict of every config field (tuples become lists); `config_from_dict` inverts it."""
-  return json.loads(json.dumps(dataclasses.asdict(config)))
+  return _as_json(config)
 
 
 def config_differences(saved: dict, current: dict, sections: Optional[tuple[str, ...]] = None) -> list[str]:
@@ -556,25 +561,24 @@ def upgrade_config_dict(data: dict) -> dict:
     name = rollout.pop("world", "paper") if isinstance(rollout, dict) else "paper"  # 'paper': the old field's default
     if name not in WORLD_PRESETS:
       raise ConfigError(f"rollout.world={name!r} is not a world preset; choose one of {sorted(WORLD_PRESETS)}")
-    data["world"] = json.loads(json.dumps(dataclasses.asdict(WORLD_PRESETS[name])))
-    data.setdefault("controller", json.loads(json.dumps(dataclasses.asdict(ControllerConfig()))))
-  _fill_defaults(Config(), data)
+    data["world"] = _as_json(WORLD_PRESETS[name])
+    data.setdefault("controller", _as_json(ControllerConfig()))
+  _fill_missing(config_to_dict(Config()), data)
   return data
 
 
-def _fill_defaults(default, values: dict) -> None:
-  """Adds to `values` (in place) every field of the dataclass instance `default` it lacks, as JSON, recursively.
+def _fill_missing(defaults: dict, values: dict) -> None:
+  """Adds to `values` (in place) every key of `defaults` it lacks, recursing into sections present in both.
 
-  A field added to mfjax after a dict was saved takes its default, the
-  value every run had before the field existed. Fields `values` has, known
-  or not, are left as they are.
+  With `config_to_dict(Config())` as `defaults`, a field added to mfjax
+  after a dict was saved takes its default, the value every run had before
+  the field existed. Fields `values` has, known or not, are left as they are.
   """
-  for field in dataclasses.fields(default):
-    value = getattr(default, field.name)
-    if field.name not in values:
-      values[field.name] = json.loads(json.dumps(dataclasses.asdict(value) if dataclasses.is_dataclass(value) else value))
-    elif dataclasses.is_dataclass(value) and isinstance(values[field.name], dict):
-      _fill_defaults(value, values[field.name])
+  for key, default in defaults.items():
+    if key not in values:
+      values[key] = copy.deepcopy(default)
+    elif isinstance(default, dict) and isinstance(values[key], dict):
+      _fill_missing(default, values[key])
 
 
 def config_from_dict(data: dict) -> Config:

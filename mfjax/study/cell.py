@@ -63,6 +63,7 @@ from collections.abc import Callable
 from importlib import metadata
 from typing import Optional
 
+from mfjax.configs.base import upgrade_config_dict
 from mfjax.exceptions import CellRecordError
 from mfjax.integrity import CHECKSUMS, write_new_json
 from mfjax.study.spec import STAGES, Cell, Study
@@ -255,8 +256,6 @@ def recipe_keys(configs: dict[str, dict]) -> dict[str, str]:
   Two stages with one key train the same network from the same start with the same data stream, so one run
   serves both (`find_trained`). `configs` is `stage_configs`' dict or a record's "configs".
   """
-  from mfjax.configs.base import upgrade_config_dict
-
   keys, previous = {}, None
   for stage in STAGES:
     if stage in configs:

@@ -84,9 +84,9 @@ def test_a_run_saved_before_a_config_field_existed_resumes_and_keeps_its_recipe_
   from mfjax.train import Checkpointer
 
   Checkpointer(str(tmp_path), config).close()
-  saved = json.load(open(tmp_path / "config.json"))
+  saved = json.loads((tmp_path / "config.json").read_text())
   del saved["train"]["augment_ratio_draw"]
-  json.dump(saved, open(tmp_path / "config.json", "w"))
+  (tmp_path / "config.json").write_text(json.dumps(saved))
   with pytest.warns(UserWarning, match="no complete checkpoint"):  # no mismatch: the missing field is at its default
     Checkpointer(str(tmp_path), config, resume=True).close()
   assert recipe_keys({"imitation": saved}) == recipe_keys({"imitation": config_to_dict(config)})
