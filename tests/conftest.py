@@ -103,8 +103,8 @@ def tiny_state(tiny_config):
 
 @pytest.fixture(scope="session")
 def tiny_sensor_env(tiny_config):
-  """(env, reset, step): 2 envs of the tiny world (every town) that observe through the tiny preset's sensors at
-  25 % damage, labels in `info`, the expert on; `reset` and `step` jitted once for the session.
+  """(reset, step) of 2 envs of the tiny world (every town) that observe through the tiny preset's sensors at
+  25 % damage, labels in `info`, the expert on: `env.reset` and `env.step` jitted once for the session.
 
   The files that drive it (`tests/test_integration.py`, `tests/sensors/test_observe.py`) share one xdist work
   unit, `work_unit("tiny_sensor_env")`, so its reset and step (with the sensors: about 20 s of compiling) are
@@ -116,7 +116,7 @@ def tiny_sensor_env(tiny_config):
   world = get_world_config("tiny")
   sensors = SensorConfig(tiny_config, damage_ratio=0.25)
   env = LabelsToInfo(create_env(world, batch_size=2, split="all", observation_fn=make_observation_fn(sensors, world)))
-  return env, jax.jit(env.reset), jax.jit(env.step)
+  return jax.jit(env.reset), jax.jit(env.step)
 
 
 @pytest.fixture(scope="session")

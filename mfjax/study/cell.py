@@ -63,7 +63,7 @@ from collections.abc import Callable
 from importlib import metadata
 from typing import Optional
 
-from mfjax.configs.base import upgrade_config_dict
+from mfjax.configs import upgrade_config_dict
 from mfjax.exceptions import CellRecordError
 from mfjax.integrity import CHECKSUMS, write_new_json
 from mfjax.study.spec import STAGES, Cell, Study

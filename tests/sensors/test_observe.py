@@ -73,7 +73,7 @@ def test_jit_vmap_matches_single_frames_and_does_not_recompile(frame_fn, road_gr
 @pytest.mark.slow
 def test_env_observation_hook_and_model_batch(tiny, tiny_sensor_env):
   world_config = get_world_config("tiny")
-  _, reset, step = tiny_sensor_env  # 2 envs, the tiny preset's sensors at 25 % damage (tests/conftest.py)
+  reset, step = tiny_sensor_env  # 2 envs, the tiny preset's sensors at 25 % damage (tests/conftest.py)
   state = step(reset(jax.random.PRNGKey(0)), jnp.zeros((2, 3)))
   obs, info = state.obs, state.info
   cam, lid, m = tiny.camera, tiny.lidar, tiny.model
